@@ -21,7 +21,7 @@ setup(
     name=package_name,
     version='0.1.0',
     packages=find_packages(exclude=['test', 'bench']),
-    package_data={'drill_twin': ['core/msgdefs/*.msg']},
+    package_data={'drill_twin': ['contract/msgdefs/*.msg']},
     data_files=[
         ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
         ('share/' + package_name, ['package.xml']),
@@ -46,6 +46,6 @@ setup(
     license='Apache-2.0',
     entry_points={
         'console_scripts': [f'{exe} = {target}' for exe, target in NODES.items()]
-        + ['drill-twin = drill_twin.cli:main'],
+        + ['drill-twin = drill_twin.cli.main:main'],
     },
 )

@@ -5,10 +5,10 @@ Run: ``python bench/bench_analyze.py [--duration 600] [--rpm 100] [--repeats 3]
 DAQ: ~3 million messages for 600 s; skipped with ``--recording``), then times, as the
 median of ``--repeats`` runs:
 
-* load: :func:`~drill_twin.core.dataset.load_recording` (raw CDR fast path), and once the
+* load: :func:`~drill_twin.recording.dataset.load_recording` (raw CDR fast path), and once the
   decoder path (``fast=False``, every message through ``mcap_ros2``) for comparison;
-* analysis: :func:`~drill_twin.core.report.process` (filters, PSDs, integration, orbits);
-* figures: :func:`~drill_twin.core.figures.make_figures` (PNG, Agg);
+* analysis: :func:`~drill_twin.analysis.report.process` (filters, PSDs, integration, orbits);
+* figures: :func:`~drill_twin.analysis.figures.make_figures` (PNG, Agg);
 * report: ``summary.json`` and ``report.md``.
 
 "x real time" is the recording's duration divided by the cost.
@@ -38,14 +38,14 @@ def main(argv=None):
     parser.add_argument('--recording', help='use this MCAP file instead of simulating')
     args = parser.parse_args(argv)
     try:
-        from drill_twin.cli import main as cli_main
+        from drill_twin.cli.main import main as cli_main
     except ImportError:                                  # run from a plain checkout
         sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-        from drill_twin.cli import main as cli_main
-    from drill_twin.core.dataset import load_recording
-    from drill_twin.core.figures import make_figures
-    from drill_twin.core.mcap_io import summary
-    from drill_twin.core.report import process, write_report
+        from drill_twin.cli.main import main as cli_main
+    from drill_twin.recording.dataset import load_recording
+    from drill_twin.analysis.figures import make_figures
+    from drill_twin.recording.mcap_io import summary
+    from drill_twin.analysis.report import process, write_report
 
     warnings.simplefilter('ignore')
     with tempfile.TemporaryDirectory() as tmp:

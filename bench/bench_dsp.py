@@ -37,10 +37,12 @@ def main(argv=None):
     parser.add_argument('--repeats', type=int, default=7)
     args = parser.parse_args(argv)
     try:
-        from drill_twin.core import dsp, orbit
+        from drill_twin.signals import dsp
+        from drill_twin.signals import orbit
     except ImportError:                                  # run from a plain checkout
         sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-        from drill_twin.core import dsp, orbit
+        from drill_twin.signals import dsp
+        from drill_twin.signals import orbit
 
     rng = np.random.default_rng(0)
     n = 6000

@@ -54,7 +54,7 @@ def main() -> int:
     from rclpy.experimental import EventsExecutor
     from rclpy.qos import QoSProfile, ReliabilityPolicy
 
-    from drill_twin.core.mcap_io import iter_messages, summary
+    from drill_twin.recording.mcap_io import iter_messages, summary
 
     tmp = Path(tempfile.mkdtemp(prefix='bench_lab_'))
     rec = tmp / 'lab.mcap'
@@ -78,7 +78,7 @@ def main() -> int:
 
     th = threading.Thread(target=spin, daemon=True)
     th.start()
-    cmd = [sys.executable, '-m', 'drill_twin.cli', 'lab', '--duration', str(args.duration),
+    cmd = [sys.executable, '-m', 'drill_twin.cli.main', 'lab', '--duration', str(args.duration),
            '--speed-rpm', '100', '--record', str(rec), '--no-report']
     t0 = time.monotonic()
     before = resource.getrusage(resource.RUSAGE_CHILDREN)

@@ -19,8 +19,8 @@ import time
 from mcap.writer import Writer
 from mcap_ros2._dynamic import serialize_dynamic
 
-from drill_twin.core import msgdefs
-from drill_twin.core.mcap_io import McapRecorder, ns_to_stamp
+from drill_twin.contract import msgdefs
+from drill_twin.recording.mcap_io import McapRecorder, ns_to_stamp
 
 T0 = 1_700_000_000_000_000_000
 RUNS = 5

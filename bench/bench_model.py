@@ -21,10 +21,10 @@ import time
 import numpy as np
 from scipy.integrate import solve_ivp
 
-from drill_twin.core import _numba_kernels as K
-from drill_twin.core import physics as P
-from drill_twin.core.config import Config
-from drill_twin.core.model import Model
+from drill_twin.model import _numba_kernels as K
+from drill_twin.model import physics as P
+from drill_twin.config import Config
+from drill_twin.model.rotor import Model
 
 RPM = math.pi / 30
 

@@ -201,7 +201,7 @@ def run_same(kind: str, args, path: str) -> dict:
 
 
 def report(kind: str, mode: str, result: dict, path: str, duration: float) -> None:
-    from drill_twin.core.mcap_io import summary
+    from drill_twin.recording.mcap_io import summary
     info = summary(path)
     recorded = {t: v['count'] for t, v in info['topics'].items()}
     sent = result['sent']

@@ -14,8 +14,8 @@ import tempfile
 import time
 from pathlib import Path
 
-from drill_twin.core.config import Config
-from drill_twin.core.sweep import SweepSettings, expand_grid, run_sweep
+from drill_twin.config import Config
+from drill_twin.studies.sweep import SweepSettings, expand_grid, run_sweep
 
 
 def main() -> None:

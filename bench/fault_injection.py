@@ -331,7 +331,7 @@ class Probe:
         from std_msgs.msg import Float64
         from std_srvs.srv import SetBool
 
-        from drill_twin.core.mcap_io import header_stamp_ns
+        from drill_twin.recording.mcap_io import header_stamp_ns
         from drill_twin.nodes._common import COMMAND_QOS, make_executor
 
         self._rclpy = rclpy
@@ -473,7 +473,7 @@ class Probe:
 # -- recordings ---------------------------------------------------------------------------
 def read_recording(path: Path) -> tuple[dict[str, tuple[array, array]], list[str]]:
     """topic -> (log times, publish times) of every readable message; warnings."""
-    from drill_twin.core.mcap_io import iter_raw
+    from drill_twin.recording.mcap_io import iter_raw
     out: dict[str, tuple[array, array]] = {}
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter('always')
@@ -533,8 +533,8 @@ def compare(probe: Probe, recorded: dict, topics: list[str], t_end_ns: int,
 
 
 def recording_info(path: Path) -> tuple[Optional[dict], str]:
-    from drill_twin.core.errors import RecordingError
-    from drill_twin.core.mcap_io import summary
+    from drill_twin.errors import RecordingError
+    from drill_twin.recording.mcap_io import summary
     try:
         with warnings.catch_warnings():
             warnings.simplefilter('ignore')
@@ -545,8 +545,8 @@ def recording_info(path: Path) -> tuple[Optional[dict], str]:
 
 RECOVER_CODE = '''
 import sys, warnings
-from drill_twin.core.errors import RecordingError
-from drill_twin.core.mcap_io import recover, summary
+from drill_twin.errors import RecordingError
+from drill_twin.recording.mcap_io import recover, summary
 with warnings.catch_warnings(record=True) as w:
     warnings.simplefilter('always')
     try:
@@ -592,7 +592,7 @@ class Bench:
                 if v is not None:
                     return float(v)
             return default
-        from drill_twin.core.config import Config
+        from drill_twin.config import Config
         cfg = Config()
         self.max_speed = param('servo_drive', 'drive.max_speed', cfg.drive.max_speed)
         self.max_acc = param('servo_drive', 'drive.max_acceleration',

@@ -11,9 +11,9 @@ from pathlib import Path
 import numpy as np
 from scipy.io import savemat
 
-from drill_twin.core.config import Config
-from drill_twin.core.model import Model
-from drill_twin.core.sensors import Accelerometer, StrainGauge
+from drill_twin.config import Config
+from drill_twin.model.rotor import Model
+from drill_twin.model.sensors import Accelerometer, StrainGauge
 
 G = 9.80665
 HERE = Path(__file__).resolve().parent

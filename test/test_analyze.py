@@ -1,4 +1,4 @@
-"""``drill-twin analyze`` and :mod:`drill_twin.core.report`: the paper's findings from a recording.
+"""``drill-twin analyze`` and :mod:`drill_twin.analysis.report`: the paper's findings from a recording.
 
 The recordings are 20 s ``simulate`` runs at the paper's two speeds, made once per module.
 What must come out (DESIGN.md section 6, README "The model"):
@@ -22,13 +22,13 @@ import numpy as np
 import pytest
 from scipy import fft
 
-from drill_twin.cli import main
-from drill_twin.core import dsp
-from drill_twin.core.dataset import DatasetWarning, load_recording
-from drill_twin.core.errors import AnalysisError
-from drill_twin.core.mcap_io import iter_messages, McapRecorder
-from drill_twin.core.orbit import orbit_metrics
-from drill_twin.core.report import AnalysisSettings, analyze, process, write_report
+from drill_twin.cli.main import main
+from drill_twin.signals import dsp
+from drill_twin.recording.dataset import DatasetWarning, load_recording
+from drill_twin.errors import AnalysisError
+from drill_twin.recording.mcap_io import iter_messages, McapRecorder
+from drill_twin.signals.orbit import orbit_metrics
+from drill_twin.analysis.report import AnalysisSettings, analyze, process, write_report
 
 PNG_MAGIC = b'\x89PNG\r\n\x1a\n'
 FIGURES = ('orbit', 'time_histories', 'forces', 'psd')

@@ -27,13 +27,13 @@ import numpy as np
 import pytest
 from scipy.io import savemat
 
-from drill_twin.cli import main
-from drill_twin.core import msgdefs
-from drill_twin.core.dataset import DatasetWarning, load_recording
-from drill_twin.core.errors import RecordingError
-from drill_twin.core.mcap_io import (iter_messages, iter_raw, McapRecorder, qos_profile_yaml,
+from drill_twin.cli.main import main
+from drill_twin.contract import msgdefs
+from drill_twin.recording.dataset import DatasetWarning, load_recording
+from drill_twin.errors import RecordingError
+from drill_twin.recording.mcap_io import (iter_messages, iter_raw, McapRecorder, qos_profile_yaml,
                                      RecordingWarning, summary)
-from drill_twin.core.replay import Replayer, ReplayOptions
+from drill_twin.recording.replay import Replayer, ReplayOptions
 
 CALL_LIMIT_S = 60.0
 #: rcutils' console lines ("[INFO] [1797...] [replay]: ..."), written to fd 2 by the nodes

@@ -4,7 +4,7 @@ from pathlib import Path
 
 import pytest
 
-from drill_twin.core.config import (Config, ConfigError, defaults_yaml, load_config,
+from drill_twin.config import (Config, ConfigError, defaults_yaml, load_config,
                                     parameter_specs, parse_set)
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -104,7 +104,10 @@ def test_missing_file_and_bad_set_syntax(tmp_path):
 def test_core_never_imports_ros():
     """core/ is the maths: it must run without ROS (CONVENTIONS: keep the split honest)."""
     offenders = []
-    for path in (ROOT / 'drill_twin' / 'core').rglob('*.py'):
+    layers = ('contract', 'model', 'signals', 'recording', 'analysis', 'studies')
+    paths = [p for layer in layers for p in (ROOT / 'drill_twin' / layer).rglob('*.py')]
+    paths += list((ROOT / 'drill_twin').glob('*.py'))
+    for path in paths:
         for node in ast.walk(ast.parse(path.read_text())):
             names = []
             if isinstance(node, ast.Import):

@@ -9,8 +9,8 @@ import yaml
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from drill_twin.cli import main
-from drill_twin.core.config import Config, ConfigError, load_config, parameter_specs, parse_set
+from drill_twin.cli.main import main
+from drill_twin.config import Config, ConfigError, load_config, parameter_specs, parse_set
 
 SPECS = parameter_specs()
 KEYS = [k for k, _, _ in SPECS]

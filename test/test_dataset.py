@@ -12,11 +12,11 @@ import warnings
 import numpy as np
 import pytest
 
-from drill_twin.cli import main
-from drill_twin.core.dataset import DatasetWarning, load_recording
-from drill_twin.core.errors import AnalysisError, RecordingError
-from drill_twin.core.mcap_io import iter_messages, McapRecorder, RecordingWarning
-from drill_twin.core.simulate import imu, rotor_joint_state
+from drill_twin.cli.main import main
+from drill_twin.recording.dataset import DatasetWarning, load_recording
+from drill_twin.errors import AnalysisError, RecordingError
+from drill_twin.recording.mcap_io import iter_messages, McapRecorder, RecordingWarning
+from drill_twin.studies.simulate import imu, rotor_joint_state
 
 T0 = 1_600_000_000_000_000_000  # ns
 

@@ -6,10 +6,10 @@ import math
 import numpy as np
 import pytest
 
-from drill_twin.core.config import Config
-from drill_twin.core.drive import DriveController, DriveTrack, VirtualMotor
-from drill_twin.core.errors import CommandRejected
-from drill_twin.core.model import Model
+from drill_twin.config import Config
+from drill_twin.model.drive import DriveController, DriveTrack, VirtualMotor
+from drill_twin.errors import CommandRejected
+from drill_twin.model.rotor import Model
 
 VMAX, AMAX, TAU = 31.416, 10.0, 0.05
 

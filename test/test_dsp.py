@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 from scipy import signal
 
-from drill_twin.core import dsp
-from drill_twin.core.errors import AnalysisError
+from drill_twin.signals import dsp
+from drill_twin.errors import AnalysisError
 
 FS = 1000.0
 RNG = np.random.default_rng(20181228)

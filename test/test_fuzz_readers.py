@@ -30,11 +30,11 @@ from hypothesis import given
 from mcap.opcode import Opcode
 import pytest
 
-from drill_twin.cli import main
-from drill_twin.core.dataset import load_recording
-from drill_twin.core.errors import DrillTwinError
-from drill_twin.core.mcap_io import iter_messages, iter_raw, RecordingWarning, summary
-from drill_twin.core.replay import Replayer, ReplayOptions
+from drill_twin.cli.main import main
+from drill_twin.recording.dataset import load_recording
+from drill_twin.errors import DrillTwinError
+from drill_twin.recording.mcap_io import iter_messages, iter_raw, RecordingWarning, summary
+from drill_twin.recording.replay import Replayer, ReplayOptions
 
 #: Wall-time bound of one reader call, s (they take 0.01-1 s; a hang is forever).
 CALL_LIMIT_S = 30.0

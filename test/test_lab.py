@@ -2,8 +2,8 @@
 import numpy as np
 import pytest
 
-from drill_twin.cli import main
-from drill_twin.core.mcap_io import iter_messages, summary
+from drill_twin.cli.main import main
+from drill_twin.recording.mcap_io import iter_messages, summary
 
 PER_SAMPLE = ('/rig/accel', '/rig/torque', '/rig/truth', '/twin/state', '/twin/accel',
               '/twin/mud_force', '/twin/contact_force')

@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 from scipy import signal
 
-from drill_twin.core.errors import ConfigError
-from drill_twin.core.live_analysis import (
+from drill_twin.errors import ConfigError
+from drill_twin.analysis.live import (
     AnalysisSettings, DUPLICATE, ERROR, FilteredStream, GAP, LiveAnalyzer, NAN, OK,
     OUT_OF_ORDER, PSD_ROWS, SampleBuffer, WARN)
 

@@ -25,9 +25,9 @@ import numpy as np
 import pytest
 import yaml
 
-from drill_twin.core import msgdefs
-from drill_twin.core.errors import RecordingError
-from drill_twin.core.mcap_io import (
+from drill_twin.contract import msgdefs
+from drill_twin.errors import RecordingError
+from drill_twin.recording.mcap_io import (
     iter_messages, McapRecorder, ns_to_stamp, qos_profile_yaml, RecordingWarning, recover,
     stamp_to_ns, summary)
 
@@ -179,8 +179,8 @@ def test_unknown_type_is_rejected_with_the_supported_list():
 
 
 def test_core_recording_modules_do_not_import_ros():
-    for name in ('mcap_io.py', 'msgdefs.py'):
-        tree = ast.parse((ROOT / 'drill_twin' / 'core' / name).read_text())
+    for name in ('recording/mcap_io.py', 'contract/msgdefs.py'):
+        tree = ast.parse((ROOT / 'drill_twin' / name).read_text())
         for node in ast.walk(tree):
             mods = ([a.name for a in node.names] if isinstance(node, ast.Import)
                     else [node.module or ''] if isinstance(node, ast.ImportFrom) else [])
@@ -460,7 +460,7 @@ def test_chunk_is_flushed_to_disk_after_flush_interval(tmp_path):
 
 _CHILD = """
 import sys, time
-from drill_twin.core.mcap_io import McapRecorder
+from drill_twin.recording.mcap_io import McapRecorder
 rec = McapRecorder(sys.argv[1], flush_interval_s=0.5)
 rec.add_channel('/drive/command', 'std_msgs/msg/Float64')
 period, i = 1.0 / 200.0, 0

@@ -28,8 +28,8 @@ from rclpy.qos import QoSProfile  # noqa: E402
 from sensor_msgs.msg import Imu, JointState  # noqa: E402
 from std_msgs.msg import Float64MultiArray  # noqa: E402
 
-from drill_twin.core.errors import ConfigError  # noqa: E402
-from drill_twin.core.live_analysis import PSD_ROWS  # noqa: E402
+from drill_twin.errors import ConfigError  # noqa: E402
+from drill_twin.analysis.live import PSD_ROWS  # noqa: E402
 from drill_twin.nodes.analysis import AnalysisNode  # noqa: E402
 
 NS = 1_000_000_000

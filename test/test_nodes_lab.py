@@ -11,7 +11,7 @@ from geometry_msgs.msg import WrenchStamped  # noqa: E402
 from sensor_msgs.msg import Imu, JointState  # noqa: E402
 from std_msgs.msg import Float64  # noqa: E402
 
-from drill_twin.core.contract import UNMEASURED_AXIS_VARIANCE  # noqa: E402
+from drill_twin.contract import UNMEASURED_AXIS_VARIANCE  # noqa: E402
 from drill_twin.nodes._common import stamp_ns  # noqa: E402
 from drill_twin.nodes.rig import RigNode  # noqa: E402
 from drill_twin.nodes.sensors import AccelerometerNode, StrainGaugeNode  # noqa: E402

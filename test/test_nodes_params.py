@@ -12,9 +12,9 @@ from rcl_interfaces.msg import ParameterType, ParameterValue  # noqa: E402
 from rcl_interfaces.srv import DescribeParameters, SetParameters  # noqa: E402
 from rclpy.parameter import Parameter  # noqa: E402
 
-from drill_twin.core.config import parameter_specs  # noqa: E402
-from drill_twin.core.errors import ConfigError  # noqa: E402
-from drill_twin.core.physics import P_MUD, P_PRESCRIBED  # noqa: E402
+from drill_twin.config import parameter_specs  # noqa: E402
+from drill_twin.errors import ConfigError  # noqa: E402
+from drill_twin.model.physics import P_MUD, P_PRESCRIBED  # noqa: E402
 from drill_twin.nodes.rig import RigNode  # noqa: E402
 from drill_twin.nodes.sensors import AccelerometerNode  # noqa: E402
 from drill_twin.nodes.servo_drive import ServoDriveNode  # noqa: E402

@@ -32,8 +32,8 @@ from geometry_msgs.msg import WrenchStamped  # noqa: E402
 from sensor_msgs.msg import Imu, JointState  # noqa: E402
 from std_msgs.msg import Float64  # noqa: E402
 
-from drill_twin.core.errors import ConfigError, RecordingError  # noqa: E402
-from drill_twin.core.mcap_io import iter_messages, summary  # noqa: E402
+from drill_twin.errors import ConfigError, RecordingError  # noqa: E402
+from drill_twin.recording.mcap_io import iter_messages, summary  # noqa: E402
 from drill_twin.nodes.recorder import (  # noqa: E402
     installed_definition, offered_qos_yaml, RecorderNode, subscription_qos)
 

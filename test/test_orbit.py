@@ -6,9 +6,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from drill_twin.core import orbit
-from drill_twin.core.errors import AnalysisError
-from drill_twin.core.orbit import orbit_metrics
+from drill_twin.signals import orbit
+from drill_twin.errors import AnalysisError
+from drill_twin.signals.orbit import orbit_metrics
 
 FS = 1000.0
 

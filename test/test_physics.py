@@ -4,10 +4,10 @@ import math
 import numpy as np
 import pytest
 
-from drill_twin.core import _numba_kernels as K
-from drill_twin.core import physics as P
-from drill_twin.core.config import Config
-from drill_twin.core.model import Model
+from drill_twin.model import _numba_kernels as K
+from drill_twin.model import physics as P
+from drill_twin.config import Config
+from drill_twin.model.rotor import Model
 
 RPM = math.pi / 30
 

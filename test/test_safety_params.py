@@ -27,9 +27,9 @@ from rcl_interfaces.srv import SetParameters, SetParametersAtomically  # noqa: E
 from rclpy.parameter import Parameter  # noqa: E402
 from sensor_msgs.msg import JointState  # noqa: E402
 
-from drill_twin.core.config import parameter_specs  # noqa: E402
-from drill_twin.core.model import substeps  # noqa: E402
-from drill_twin.core.physics import pack_params  # noqa: E402
+from drill_twin.config import parameter_specs  # noqa: E402
+from drill_twin.model.rotor import substeps  # noqa: E402
+from drill_twin.model.physics import pack_params  # noqa: E402
 from drill_twin.nodes._model_node import ModelNode  # noqa: E402
 from drill_twin.nodes.rig import RigNode  # noqa: E402
 from drill_twin.nodes.servo_drive import ServoDriveNode  # noqa: E402

@@ -8,7 +8,7 @@ import pytest
 from rosbags.highlevel import AnyReader
 from rosbags.typesys import Stores, get_typestore
 
-from drill_twin.cli import main
+from drill_twin.cli.main import main
 
 EXPECTED = {
     '/drive/command': 'std_msgs/msg/Float64',

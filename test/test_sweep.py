@@ -4,11 +4,11 @@ import math
 
 import pytest
 
-from drill_twin.cli import main
-from drill_twin.core.config import Config, ConfigError
-from drill_twin.core.stability import (growth_rate, whirl_threshold,
+from drill_twin.cli.main import main
+from drill_twin.config import Config, ConfigError
+from drill_twin.model.stability import (growth_rate, whirl_threshold,
                                        whirl_threshold_closed_form)
-from drill_twin.core.sweep import (COLUMNS, SweepSettings, case_config, expand_grid,
+from drill_twin.studies.sweep import (COLUMNS, SweepSettings, case_config, expand_grid,
                                    run_case, run_sweep)
 
 RPM = math.pi / 30

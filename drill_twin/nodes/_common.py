@@ -34,7 +34,7 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from rclpy.signals import SignalHandlerOptions
 from rclpy.task import Future
 
-from ..core.errors import DrillTwinError
+from drill_twin.errors import DrillTwinError
 
 NS_PER_S = 1_000_000_000
 

@@ -76,13 +76,13 @@ from rclpy.node import Node
 from sensor_msgs.msg import JointState
 from std_srvs.srv import Trigger
 
-from ..core.config import parameter_specs
-from ..core.contract import DRIVE_JOINT
-from ..core.drive import DriveTrack
-from ..core.model import Model, ModelDivergedError, Outputs, substeps
-from ..core.physics import COL, initial_state, pack_params
-from ._common import NS_PER_S, STATE_QOS, reliable, stamp_ns
-from ._params import NodeParameters, extra
+from drill_twin.config import parameter_specs
+from drill_twin.contract import DRIVE_JOINT
+from drill_twin.model.drive import DriveTrack
+from drill_twin.model.rotor import Model, ModelDivergedError, Outputs, substeps
+from drill_twin.model.physics import COL, initial_state, pack_params
+from drill_twin.nodes._common import NS_PER_S, STATE_QOS, reliable, stamp_ns
+from drill_twin.nodes._params import NodeParameters, extra
 
 MODEL_EXTRAS = {
     'tick_rate': extra(50.0, 'Hz', 1.0, 1000.0, read_only=True,

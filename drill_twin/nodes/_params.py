@@ -35,8 +35,8 @@ from rclpy.exceptions import ParameterNotDeclaredException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 
-from ..core.config import SECTIONS, Config, _check_value, parameter_specs, range_text
-from ..core.errors import ConfigError
+from drill_twin.config import SECTIONS, Config, _check_value, parameter_specs, range_text
+from drill_twin.errors import ConfigError
 
 INF = math.inf
 

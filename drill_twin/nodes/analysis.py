@@ -3,7 +3,7 @@
 ``ros2 run drill_twin analysis [--ros-args -p window:=20.0 -p residual_warn:=0.3]``
 
 The logic (buffers, sample policy, filters, spectra, metrics, status) is
-:mod:`drill_twin.core.live_analysis`; this node converts messages and publishes.
+:mod:`drill_twin.analysis.live`; this node converts messages and publishes.
 """
 from __future__ import annotations
 
@@ -20,12 +20,12 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from sensor_msgs.msg import Imu, JointState
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 
-from ..core.contract import DRIVE_JOINT, ROTOR_JOINTS
-from ..core.errors import ConfigError, DrillTwinError
-from ..core.live_analysis import (AnalysisResult, AnalysisSettings, ERROR, LiveAnalyzer,
+from drill_twin.contract import DRIVE_JOINT, ROTOR_JOINTS
+from drill_twin.errors import ConfigError, DrillTwinError
+from drill_twin.analysis.live import (AnalysisResult, AnalysisSettings, ERROR, LiveAnalyzer,
                                   OK, PSD_ROWS, settings_specs, WARN)
-from ._common import reliable, run_nodes, set_stamp, stamp_ns, STATE_QOS
-from ._params import extra, NodeParameters
+from drill_twin.nodes._common import reliable, run_nodes, set_stamp, stamp_ns, STATE_QOS
+from drill_twin.nodes._params import extra, NodeParameters
 
 __all__ = ['AnalysisNode', 'main', 'format_value']
 
@@ -76,7 +76,7 @@ class AnalysisNode(Node):
         positions in m^2/Hz; NaN rows for streams without data.
     analysis/metrics : diagnostic_msgs/DiagnosticArray, every ``period``
         One status ``drill_twin/analysis/metrics`` whose KeyValues are the metrics of
-        :meth:`drill_twin.core.live_analysis.LiveAnalyzer.analyse` (unit in the key:
+        :meth:`drill_twin.analysis.live.LiveAnalyzer.analyse` (unit in the key:
         ``*_dominant_frequency_hz``, ``*_synchronous_ratio``, ``drive_frequency_hz``,
         ``truth_orbit_*``/``twin_state_orbit_*``, ``accel_residual_rms_m_s2``,
         ``accel_residual_relative``, ``position_residual_rms_m``,

@@ -1,7 +1,7 @@
 """Live MCAP recorder: raw (serialised) subscriptions written as they arrive.
 
 RecorderNode records every discovered topic (default) or a selection to a ROS 2 MCAP file
-through :class:`drill_twin.core.mcap_io.McapRecorder` (profile ``ros2``, ``cdr`` messages,
+through :class:`drill_twin.recording.mcap_io.McapRecorder` (profile ``ros2``, ``cdr`` messages,
 ``ros2msg`` schemas with the full dependency text, zstd/lz4 chunks, summary and indexes,
 ``offered_qos_profiles`` per channel; DESIGN.md section 4).
 
@@ -88,9 +88,9 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from rclpy.topic_or_service_is_hidden import topic_or_service_is_hidden
 import yaml
 
-from drill_twin.core import msgdefs
-from drill_twin.core.errors import ConfigError, RecordingError
-from drill_twin.core.mcap_io import McapRecorder
+from drill_twin.contract import msgdefs
+from drill_twin.errors import ConfigError, RecordingError
+from drill_twin.recording.mcap_io import McapRecorder
 from drill_twin.nodes._common import run_nodes
 
 __all__ = ['RecorderNode', 'installed_definition', 'main', 'offered_qos_yaml',
@@ -191,7 +191,7 @@ def _installed_msg_text(type_name: str) -> Optional[str]:
 def installed_definition(type_name: str) -> Optional[str]:
     """Full ``ros2msg`` text of a non-embedded type from the installed ``.msg`` files.
 
-    Same layout and dependency order as :func:`drill_twin.core.msgdefs.schema_text`
+    Same layout and dependency order as :func:`drill_twin.contract.msgdefs.schema_text`
     (rosbag2's ``get_full_text``); None if any definition is missing.
     """
     seen: set[str] = set()

@@ -48,9 +48,9 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from rosgraph_msgs.msg import Clock
 from std_srvs.srv import SetBool
 
-from ..core.errors import DrillTwinError
-from ..core.replay import ReplayOptions, Replayer, parse_remap
-from ._common import reliable, set_stamp
+from drill_twin.errors import DrillTwinError
+from drill_twin.recording.replay import ReplayOptions, Replayer, parse_remap
+from drill_twin.nodes._common import reliable, set_stamp
 
 
 def qos_from_offer(text: str, default_depth: int = 1000) -> QoSProfile:
@@ -182,7 +182,7 @@ def main(args: Optional[list] = None) -> int:
     """``ros2 run drill_twin replay --ros-args -p file:=FILE``; ends when the replay ends."""
     import signal
 
-    from ._common import close_nodes, make_executor, spin_until_stopped
+    from drill_twin.nodes._common import close_nodes, make_executor, spin_until_stopped
     argv = list(sys.argv if args is None else args)
     rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO)
     stop = threading.Event()

@@ -11,11 +11,11 @@ import numpy as np
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 
-from ..core.contract import ROTOR_JOINTS, STATOR_FRAME
-from ..core.model import Outputs
-from ..core.physics import OUT_NAMES
-from ._common import STATE_QOS, run_nodes, split_stamps, stream_qos
-from ._model_node import ModelNode
+from drill_twin.contract import ROTOR_JOINTS, STATOR_FRAME
+from drill_twin.model.rotor import Outputs
+from drill_twin.model.physics import OUT_NAMES
+from drill_twin.nodes._common import STATE_QOS, run_nodes, split_stamps, stream_qos
+from drill_twin.nodes._model_node import ModelNode
 
 #: column labels of /rig/samples (dim[1].label, comma-separated)
 SAMPLE_COLUMNS = ('t_sec', 't_nsec') + OUT_NAMES

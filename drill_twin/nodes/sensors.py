@@ -14,12 +14,12 @@ from rclpy.node import Node
 from sensor_msgs.msg import Imu
 from std_msgs.msg import Float64MultiArray
 
-from ..core.contract import UNUSED_COVARIANCE, accel_covariance
-from ..core.model import Outputs
-from ..core.sensors import Accelerometer, StrainGauge
-from ._common import STATE_QOS, run_nodes, split_stamps, stream_qos
-from ._params import NodeParameters
-from .rig import parse_samples
+from drill_twin.contract import UNUSED_COVARIANCE, accel_covariance
+from drill_twin.model.rotor import Outputs
+from drill_twin.model.sensors import Accelerometer, StrainGauge
+from drill_twin.nodes._common import STATE_QOS, run_nodes, split_stamps, stream_qos
+from drill_twin.nodes._params import NodeParameters
+from drill_twin.nodes.rig import parse_samples
 
 #: frame of /rig/torque (the strain gauge sits on the shaft; same as the offline simulator)
 SHAFT_FRAME = 'shaft'
@@ -74,7 +74,7 @@ class _DaqNode(Node):
 
 
 class AccelerometerNode(_DaqNode):
-    """Two-axis chuck accelerometer (core :class:`~drill_twin.core.sensors.Accelerometer`).
+    """Two-axis chuck accelerometer (core :class:`~drill_twin.model.sensors.Accelerometer`).
 
     Subscribes
     ----------
@@ -123,7 +123,7 @@ class AccelerometerNode(_DaqNode):
 
 
 class StrainGaugeNode(_DaqNode):
-    """Shaft torque strain gauge (core :class:`~drill_twin.core.sensors.StrainGauge`).
+    """Shaft torque strain gauge (core :class:`~drill_twin.model.sensors.StrainGauge`).
 
     Subscribes
     ----------

@@ -38,11 +38,11 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64, Float64MultiArray
 from std_srvs.srv import SetBool, Trigger
 
-from ..core.contract import DRIVE_JOINT
-from ..core.drive import DriveController
-from ..core.errors import CommandRejected
-from ._common import COMMAND_QOS, STATE_QOS, run_nodes, set_stamp
-from ._params import NodeParameters, extra
+from drill_twin.contract import DRIVE_JOINT
+from drill_twin.model.drive import DriveController
+from drill_twin.errors import CommandRejected
+from drill_twin.nodes._common import COMMAND_QOS, STATE_QOS, run_nodes, set_stamp
+from drill_twin.nodes._params import NodeParameters, extra
 
 #: the effort falls back to 0 when the rig's sample bus is older than this
 EFFORT_TIMEOUT_NS = 500_000_000
@@ -63,7 +63,7 @@ DRIVE_EXTRAS = {
 
 
 class ServoDriveNode(Node):
-    """The drive: a :class:`~drill_twin.core.drive.DriveController` behind ROS interfaces.
+    """The drive: a :class:`~drill_twin.model.drive.DriveController` behind ROS interfaces.
 
     Starts disabled (unless ``enabled_on_start``). Refused commands (non-finite, beyond
     ``drive.max_speed``, while disabled or e-stopped) are logged as warnings (throttled to

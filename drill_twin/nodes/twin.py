@@ -11,13 +11,13 @@ import numpy as np
 from geometry_msgs.msg import WrenchStamped
 from sensor_msgs.msg import Imu, JointState
 
-from ..core.contract import STATOR_FRAME, UNUSED_COVARIANCE, accel_covariance
-from ..core.model import Outputs
-from ..core.sensors import true_acceleration
-from ._common import run_nodes, split_stamps, stream_qos
-from ._model_node import ModelNode
-from ._params import extra
-from .rig import publish_rotor_states, rotor_state_message
+from drill_twin.contract import STATOR_FRAME, UNUSED_COVARIANCE, accel_covariance
+from drill_twin.model.rotor import Outputs
+from drill_twin.model.sensors import true_acceleration
+from drill_twin.nodes._common import run_nodes, split_stamps, stream_qos
+from drill_twin.nodes._model_node import ModelNode
+from drill_twin.nodes._params import extra
+from drill_twin.nodes.rig import publish_rotor_states, rotor_state_message
 
 
 #: the lowest non-zero twin publish rate, Hz

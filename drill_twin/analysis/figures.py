@@ -1,0 +1,361 @@
+"""The report's figures (PNG), in the style of the paper's Figs. 5-8.
+
+Matplotlib's object-oriented API on the Agg canvas (``Figure`` + ``FigureCanvasAgg``): no
+pyplot, no global figure registry, no GUI backend, whatever ``MPLBACKEND`` says. One
+column (or one colour) per run, so two runs -- 50 vs 100 rpm, simulation vs measurement --
+sit side by side.
+
+Long records are drawn without losing their envelope: a line of more than
+``MAX_LINE_POINTS`` samples keeps the minimum and the maximum of every bucket of samples
+(:func:`envelope`). The orbit shows the last ``ORBIT_TAIL_S`` seconds of the analysis
+span at full rate.
+"""
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Any, Optional, Sequence
+
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+import numpy as np
+
+from drill_twin.analysis.report import RunAnalysis, Series
+
+__all__ = ['make_figures', 'envelope', 'MAX_LINE_POINTS', 'ORBIT_TAIL_S', 'RUN_COLOURS']
+
+#: Longest line drawn as is (samples); longer ones are reduced to a min/max envelope.
+MAX_LINE_POINTS = 6000
+#: The orbit plot shows this much of the end of the analysis span, s.
+ORBIT_TAIL_S = 20.0
+#: Run colours for overlays (paper Fig. 6: low speed red, high speed blue).
+RUN_COLOURS = ('tab:red', 'tab:blue')
+XY_COLOURS = ('tab:blue', 'tab:orange')
+DPI = 110
+
+
+def envelope(t: np.ndarray, y: np.ndarray, max_points: int = MAX_LINE_POINTS
+             ) -> tuple[np.ndarray, np.ndarray]:
+    """Reduce a long line to the min and max of each bucket, in time order.
+
+    Parameters
+    ----------
+    t, y : ndarray, shape (n,)
+        Abscissa and samples.
+    max_points : int
+        Largest number of points returned.
+
+    Returns
+    -------
+    t, y : ndarray
+        At most ``max_points`` points whose polyline has the same envelope as the input.
+    """
+    n = y.size
+    if n <= max_points:
+        return t, y
+    k = int(math.ceil(n / (max_points // 2)))
+    m = n // k
+    block = y[:m * k].reshape(m, k)
+    lo, hi = np.argmin(block, axis=1), np.argmax(block, axis=1)
+    idx = np.column_stack([np.minimum(lo, hi), np.maximum(lo, hi)]) + (np.arange(m) * k)[:, None]
+    idx = idx.ravel()
+    return t[idx], y[idx]
+
+
+def _figure(width: float, height: float) -> Figure:
+    fig = Figure(figsize=(width, height), dpi=DPI, layout='constrained')
+    FigureCanvasAgg(fig)
+    return fig
+
+
+def _save(fig: Figure, path: Path) -> None:
+    fig.savefig(path, dpi=DPI, format='png')
+
+
+def _line(ax: Any, s: Series, scale: float = 1.0, **kw: Any) -> None:
+    t, y = envelope(s.t_s, s.y * scale)
+    ax.plot(t, y, lw=0.7, **kw)
+
+
+def _shade_skip(ax: Any, run: RunAnalysis) -> None:
+    w = run.summary['window']
+    if w['skip_s'] > 0:
+        ax.axvspan(w['start_s'], w['analysis_start_s'], color='0.85', zorder=0, lw=0)
+
+
+# --------------------------------------------------------------------------- orbit
+
+_ORBIT_LINES = (
+    (('disp_int_x', 'disp_int_y'), dict(color='0.45', lw=0.5, ls=':'), 'from accelerometer'),
+    (('disp_x', 'disp_y'), dict(color='tab:blue', lw=0.6), 'primary'),
+    (('twin_disp_x', 'twin_disp_y'), dict(color='tab:green', lw=0.5), 'twin'),
+)
+
+
+def orbit_figure(runs: Sequence[RunAnalysis], path: Path) -> bool:
+    """Rotor-centre orbit in mm inside the clearance circle, one panel per run."""
+    usable = [r for r in runs if 'disp_x' in r.series]
+    if not usable:
+        return False
+    fig = _figure(5.2 * len(runs), 5.6)
+    axes = fig.subplots(1, len(runs), squeeze=False)[0]
+    clearance = max(r.settings.clearance for r in runs)
+    reach = clearance
+    for r in usable:
+        reach = max(reach, float(np.max(np.abs(r.series['disp_x'].ys))),
+                    float(np.max(np.abs(r.series['disp_y'].ys))))
+    lim = 1e3 * reach * 1.12
+    phi = np.linspace(0, 2 * np.pi, 361)
+    for ax, r in zip(axes, runs):
+        ax.set_aspect('equal')
+        ax.set_xlim(-lim, lim)
+        ax.set_ylim(-lim, lim)
+        c = 1e3 * r.settings.clearance
+        ax.plot(c * np.cos(phi), c * np.sin(phi), 'k--', lw=1.0,
+                label=f'clearance {c:.1f} mm (stator)')
+        ax.plot(0, 0, 'k+', ms=8)
+        ax.set_xlabel('x (mm)')
+        ax.set_ylabel('y (mm)')
+        ax.grid(True, lw=0.3)
+        if 'disp_x' not in r.series:
+            ax.set_title(f'{r.label}\nno displacement')
+            continue
+        t_end = r.span_s[1]
+        tail = max(r.span_s[0], t_end - ORBIT_TAIL_S)
+        for (nx, ny), style, name in _ORBIT_LINES:
+            if nx not in r.series:
+                continue
+            sx, sy = r.series[nx], r.series[ny]
+            sel = sx.span & (sx.t_s >= tail)
+            label = sx.source.split(' (')[0] if name == 'primary' else name
+            ax.plot(1e3 * sx.y[sel], 1e3 * sy.y[sel], label=label, **style)
+        o = r.summary.get('orbit', {})
+        ax.set_title(f'{r.label}\nlast {min(ORBIT_TAIL_S, t_end - r.span_s[0]):.0f} s: '
+                     f'mean r {1e3 * o.get("mean_radius_m", math.nan):.2f} mm, '
+                     f'{o.get("whirl_direction", "?")} whirl', fontsize=9)
+    handles: dict[str, Any] = {}
+    for ax in axes:
+        for h, lab in zip(*ax.get_legend_handles_labels()):
+            handles.setdefault(lab, h)
+    fig.legend(list(handles.values()), list(handles), loc='outside lower center',
+               ncols=min(4, len(handles)), fontsize=8, frameon=False)
+    _save(fig, path)
+    return True
+
+
+# --------------------------------------------------------------------------- histories
+
+_HISTORY_ROWS = (
+    ('acceleration (m/s$^2$)', ('accel_x', 'accel_y'), 1.0, None),
+    ('velocity (mm/s)', ('vel_x', 'vel_y'), 1e3, ('vel_int_x',)),
+    ('displacement (mm)', ('disp_x', 'disp_y'), 1e3, ('disp_int_x',)),
+    ('shaft torque (N m)', ('torque',), 1.0, None),
+)
+
+
+def time_history_figure(runs: Sequence[RunAnalysis], path: Path) -> bool:
+    """Acceleration, velocity, displacement and torque against time, a column per run."""
+    rows = [row for row in _HISTORY_ROWS if any(row[1][0] in r.series for r in runs)]
+    if not rows:
+        return False
+    fig = _figure(6.5 * len(runs), 1.9 * len(rows) + 0.6)
+    axes = fig.subplots(len(rows), len(runs), squeeze=False, sharex='col')
+    for j, r in enumerate(runs):
+        for i, (ylabel, names, scale, extra) in enumerate(rows):
+            ax = axes[i, j]
+            _shade_skip(ax, r)
+            for k, name in enumerate(names):
+                if name in r.series:
+                    _line(ax, r.series[name], scale, color=XY_COLOURS[k % 2],
+                          label=name.rsplit('_', 1)[-1] if len(names) > 1 else None)
+            for name in extra or ():
+                if name in r.series:
+                    _line(ax, r.series[name], scale, color='k', ls=':', alpha=0.7,
+                          label='x from accelerometer')
+            ax.set_ylabel(ylabel, fontsize=8)
+            ax.grid(True, lw=0.3)
+            if ax.get_legend_handles_labels()[0]:
+                ax.legend(loc='upper right', fontsize=7, ncols=3)
+        axes[0, j].set_title(f'{r.label} (grey: skipped start-up)', fontsize=9)
+        axes[-1, j].set_xlabel('time from recording start (s)')
+    _save(fig, path)
+    return True
+
+
+# --------------------------------------------------------------------------- forces
+
+def forces_figure(runs: Sequence[RunAnalysis], path: Path) -> bool:
+    """Mud-force magnitude (linear and log) and contact force, runs overlaid (Fig. 6)."""
+    have_mud = any('mud_force' in r.series for r in runs)
+    have_contact = any('contact_force' in r.series for r in runs)
+    if not (have_mud or have_contact):
+        return False
+    panels = []
+    if have_mud:
+        panels.append(('mud_force', '|mud force| (N)', 'linear'))
+        if len(runs) > 1:   # runs of very different force levels: both visible on a log axis
+            panels.append(('mud_force', '|mud force| (N), log scale', 'log'))
+    if have_contact:
+        panels.append(('contact_force', '|contact force| (N)', 'linear'))
+    fig = _figure(9.0, 2.2 * len(panels) + 0.6)
+    axes = fig.subplots(len(panels), 1, squeeze=False, sharex=True)[:, 0]
+    for ax, (name, ylabel, yscale) in zip(axes, panels):
+        for j, r in enumerate(runs):
+            if name not in r.series:
+                continue
+            s = r.series[name]
+            f = r.summary['forces'].get(name.split('_')[0], {})
+            label = r.label
+            if f:
+                label += f': mean {f["mean_n"]:.3g} N, RMS {f["rms_n"]:.3g} N'
+            if yscale == 'log':
+                floor = float(np.min(s.ys[s.ys > 0])) / 2 if np.any(s.ys > 0) else 1e-6
+                t, y = envelope(s.t_s[s.span], np.maximum(s.ys, floor))
+                ax.plot(t, y, lw=0.7, color=RUN_COLOURS[j % 2], label=r.label)
+            else:
+                _line(ax, s, 1.0, color=RUN_COLOURS[j % 2], label=label)
+            if len(runs) == 1:
+                _shade_skip(ax, r)
+        ax.set_yscale(yscale)
+        ax.set_ylabel(ylabel, fontsize=8)
+        ax.grid(True, lw=0.3)
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(loc='upper right', fontsize=7)
+    axes[0].set_title('Drill-mud and stator-contact forces (filtered, zero phase)', fontsize=9)
+    axes[-1].set_xlabel('time from recording start (s)')
+    _save(fig, path)
+    return True
+
+
+# --------------------------------------------------------------------------- spectra
+
+_PSD_ROWS = (
+    ('displacement (m$^2$/Hz)', ('disp_x', 'disp_y', 'disp_int_x', 'twin_disp_x')),
+    ('acceleration ((m/s$^2$)$^2$/Hz)', ('accel_x', 'accel_y', 'twin_accel_x')),
+    ('shaft torque ((N m)$^2$/Hz)', ('torque',)),
+    ('|mud force| (N$^2$/Hz)', ('mud_force',)),
+)
+_PSD_STYLE = {
+    'disp_x': dict(color=XY_COLOURS[0], label='x'),
+    'disp_y': dict(color=XY_COLOURS[1], label='y'),
+    'disp_int_x': dict(color='k', ls=':', label='x from accelerometer'),
+    'twin_disp_x': dict(color='tab:green', label='twin x'),
+    'accel_x': dict(color=XY_COLOURS[0], label='x'),
+    'accel_y': dict(color=XY_COLOURS[1], label='y'),
+    'twin_accel_x': dict(color='tab:green', label='twin x'),
+    'torque': dict(color='tab:purple', label=None),
+    'mud_force': dict(color='tab:brown', label=None),
+}
+
+
+def _mark_harmonics(ax: Any, f_sync: Optional[float], n: int, f_max: float) -> None:
+    if not f_sync:
+        return
+    for k in range(1, n + 1):
+        fk = k * f_sync
+        if fk > f_max:
+            break
+        ax.axvline(fk, color='0.35', ls='--', lw=0.7, zorder=1)
+        ax.text(fk, 1.0 - 0.07 * (k - 1), f' {k}x', transform=ax.get_xaxis_transform(),
+                fontsize=7, va='top', ha='left', color='0.25')
+
+
+def psd_figure(runs: Sequence[RunAnalysis], path: Path) -> bool:
+    """Welch PSDs on a log scale with 1x and harmonics marked, a column per run."""
+    rows = [row for row in _PSD_ROWS if any(n in r.spectra for r in runs for n in row[1])]
+    if not rows:
+        return False
+    cutoff = max(r.settings.cutoff_hz for r in runs)
+    fig = _figure(6.0 * len(runs), 2.3 * len(rows) + 0.6)
+    axes = fig.subplots(len(rows), len(runs), squeeze=False, sharex=True, sharey='row')
+    for j, r in enumerate(runs):
+        for i, (ylabel, names) in enumerate(rows):
+            ax = axes[i, j]
+            top = 0.0
+            for name in names:
+                if name not in r.spectra:
+                    continue
+                f, p = r.spectra[name]
+                sel = (f > 0) & (f <= 1.25 * cutoff)
+                if not np.any(p[sel] > 0):
+                    continue
+                ax.semilogy(f[sel], np.maximum(p[sel], 1e-300), lw=0.8, **_PSD_STYLE[name])
+                top = max(top, float(p[sel].max()))
+            if top > 0:
+                ax.set_ylim(top * 1e-9, top * 5)
+            _mark_harmonics(ax, r.f_sync, r.settings.n_harmonics, 1.25 * cutoff)
+            ax.axvline(r.settings.cutoff_hz, color='tab:red', lw=0.6, ls=':', zorder=1)
+            ax.set_xlim(0, 1.25 * cutoff)
+            ax.grid(True, lw=0.3, which='major')
+            if j == 0:
+                ax.set_ylabel(ylabel, fontsize=8)
+            if ax.get_legend_handles_labels()[0]:
+                ax.legend(loc='lower left', fontsize=7, ncols=2)
+        sync = f'1x = {r.f_sync:.3f} Hz' if r.f_sync else 'no 1x'
+        axes[0, j].set_title(f'{r.label}: {sync}; dotted red: {r.settings.cutoff_hz:g} Hz '
+                             'cut-off', fontsize=9)
+        axes[-1, j].set_xlabel('frequency (Hz)')
+    # a shared y axis per row would let a quiet run's floor hide a loud run's: so the
+    # limits are those of the loudest run per row
+    for i in range(len(rows)):
+        tops = [ax.get_ylim()[1] for ax in axes[i]]
+        for ax in axes[i]:
+            ax.set_ylim(max(tops) * 2e-10, max(tops))
+    _save(fig, path)
+    return True
+
+
+def spectrogram_figure(runs: Sequence[RunAnalysis], path: Path) -> bool:
+    """Spectrogram of the displacement (or acceleration) with the drive's 1x, 2x lines."""
+    usable = [r for r in runs if r.spectrogram is not None]
+    if not usable:
+        return False
+    fig = _figure(6.5 * len(usable), 4.2)
+    axes = fig.subplots(1, len(usable), squeeze=False)[0]
+    for ax, r in zip(axes, usable):
+        sg = r.spectrogram
+        f, t, sxx = sg['f'], sg['t'], sg['S']
+        sel = f <= 1.25 * r.settings.cutoff_hz
+        level = 10 * np.log10(np.maximum(sxx[sel], 1e-300))
+        vmax = float(level.max())
+        mesh = ax.pcolormesh(t, f[sel], level, shading='nearest', cmap='viridis',
+                             vmin=vmax - 80, vmax=vmax, rasterized=True)
+        fig.colorbar(mesh, ax=ax, label=f'{sg["label"]} PSD (dB re 1 {sg["unit"]}$^2$/Hz)')
+        if r.drive is not None:
+            td, wd = r.drive
+            for k, colour in ((1, 'tab:red'), (2, 'tab:orange')):
+                ax.plot(td, k * np.abs(wd) / (2 * np.pi), color=colour, lw=1.0,
+                        ls='-' if k == 1 else '--', label=f'{k}x drive speed')
+            ax.legend(loc='upper left', fontsize=7)
+        ax.set_ylim(0, 1.25 * r.settings.cutoff_hz)
+        ax.set_xlabel('time from recording start (s)')
+        ax.set_ylabel('frequency (Hz)')
+        ax.set_title(f'{r.label}: {sg["label"]}', fontsize=9)
+    _save(fig, path)
+    return True
+
+
+_FIGURES = (('orbit', orbit_figure), ('time_histories', time_history_figure),
+            ('forces', forces_figure), ('psd', psd_figure),
+            ('spectrogram', spectrogram_figure))
+
+
+def make_figures(out_dir: Path | str, runs: Sequence[RunAnalysis]) -> dict[str, str]:
+    """Draw every figure the runs have data for into ``out_dir``.
+
+    Returns
+    -------
+    dict of str to str
+        Figure key -> file name (``orbit.png``, ``time_histories.png``, ``forces.png``,
+        ``psd.png`` and, when a run's drive speed varies, ``spectrogram.png``).
+    """
+    out = Path(out_dir)
+    made = {}
+    for key, draw in _FIGURES:
+        name = f'{key}.png'
+        target = out / name
+        if draw(runs, target):
+            made[key] = name
+        elif target.exists():
+            target.unlink()   # a stale figure from an earlier run would be misleading
+    return made

@@ -1,0 +1,93 @@
+"""``drill-twin analyze``: the paper's signal analysis of a recording, as a report.
+
+::
+
+    drill-twin analyze FILE.mcap --out DIR [--compare OTHER.mcap] [--start S] [--end S]
+                       [--skip S] [--cutoff HZ] [--order N] [--clearance M]
+
+Writes ``orbit.png``, ``time_histories.png``, ``forces.png``, ``psd.png`` (and
+``spectrogram.png`` when the drive speed varies), ``summary.json`` and ``report.md`` into
+DIR and prints the key numbers. ``--start``/``--end`` (s from the recording start) apply
+to both files. Errors (missing, unreadable or non-MCAP file, an empty window, a bad
+setting) end with one line and exit status 2.
+"""
+from __future__ import annotations
+
+import argparse
+import math
+from pathlib import Path
+import sys
+import warnings
+
+__all__ = ['add_parser', 'cmd_analyze']
+
+
+def _seconds(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f'{text!r} is not a number of seconds') from None
+    if not math.isfinite(v) or v < 0:
+        raise argparse.ArgumentTypeError(f'{text!r} must be a time >= 0 s')
+    return v
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    from drill_twin.cli.main import positive_float as _positive
+    """Register ``analyze`` with the ``drill-twin`` subcommand parser."""
+    p = sub.add_parser(
+        'analyze', help='orbit, spectra and forces of a recording (paper processing)',
+        description='Analyse a ROS 2 MCAP recording as in the paper: 3rd-order Butterworth '
+        'low-pass at 20 Hz applied zero-phase (offline), Welch PSD, orbit metrics, mud and '
+        'contact forces; write figures, summary.json and report.md.')
+    p.add_argument('file', metavar='FILE.mcap', help='recording (simulate, recorder, rosbag2)')
+    p.add_argument('--out', required=True, metavar='DIR', help='output directory')
+    p.add_argument('--compare', metavar='OTHER.mcap',
+                   help='second recording laid side by side (e.g. 100 rpm vs 50 rpm)')
+    p.add_argument('--start', type=_seconds, metavar='S',
+                   help='window start, s from the recording start (default 0)')
+    p.add_argument('--end', type=_seconds, metavar='S',
+                   help='window end, s from the recording start (default: the end)')
+    p.add_argument('--skip', type=_seconds, metavar='S',
+                   help='start-up transient discarded from the window start, s (default: '
+                   'max(25 %% of the window, drive settling time), at most half the window)')
+    p.add_argument('--cutoff', type=_positive, default=20.0, metavar='HZ',
+                   help='low-pass cut-off, Hz (default 20, as in the paper)')
+    p.add_argument('--order', type=int, default=3, metavar='N',
+                   help='Butterworth order (default 3, as in the paper)')
+    p.add_argument('--clearance', type=_positive, metavar='M',
+                   help='radial clearance for the orbit plot, m (default: configuration, '
+                   '0.015)')
+    p.set_defaults(func=cmd_analyze)
+
+
+def _warning_printer(message, category, filename, lineno, file=None, line=None) -> None:
+    print(f'drill-twin analyze: warning: {message}', file=sys.stderr)
+
+
+def cmd_analyze(args: argparse.Namespace) -> int:
+    """Run the analysis; package errors propagate to ``cli.main`` (exit status 2)."""
+    from drill_twin.recording.dataset import load_recording
+    from drill_twin.errors import AnalysisError
+    from drill_twin.analysis.report import AnalysisSettings, format_text_summary, process, write_report
+
+    settings = AnalysisSettings(cutoff_hz=args.cutoff, order=args.order, skip_s=args.skip,
+                                clearance_m=args.clearance)
+    if args.start is not None and args.end is not None and args.end <= args.start:
+        raise AnalysisError(f'empty time window: --end {args.end:g} s is not after '
+                            f'--start {args.start:g} s')
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():     # before minutes of loading, not after
+        raise AnalysisError(f'output {args.out!r} exists and is not a directory')
+    runs = []
+    previous = warnings.showwarning
+    warnings.showwarning = _warning_printer
+    try:
+        for path in [args.file] + ([args.compare] if args.compare else []):
+            rec = load_recording(path, args.start, args.end)
+            runs.append(process(rec, settings))
+    finally:
+        warnings.showwarning = previous
+    doc = write_report(args.out, runs)
+    print(format_text_summary(doc))
+    return 0

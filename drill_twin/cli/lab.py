@@ -1,0 +1,297 @@
+"""``drill-twin lab``: the whole simulated lab in one process, launch-free.
+
+Composes the servo drive, the virtual rig, the accelerometer and strain-gauge DAQ nodes,
+the real-time twin, the analysis node, the recorder and an operator that enables the drive
+and plays the speed profile -- all in one EventsExecutor, over real topics (Fast DDS) --
+then runs ``drill-twin analyze`` on the recording.
+
+With ``--replay FILE`` the rig side comes from a recording instead: the replay node
+republishes the measured streams with ``/clock``, and the twin, analysis and recorder run
+on that simulated time, so the new recording holds measurement and twin side by side.
+
+Parameters: ``--config`` takes a ROS 2 parameter file (``config/lab.yaml``: sections per
+node name, ``/**`` for all), exactly what each executable takes with
+``--ros-args --params-file``; ``--set key=value`` overrides a model key in the rig and the
+twin, ``--rig-set`` / ``--twin-set`` in one of them only.
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import signal
+import sys
+import threading
+import time
+from pathlib import Path
+
+MEASURED_TOPICS = ('/drive/command', '/drive/state', '/rig/accel', '/rig/torque',
+                   '/rig/truth')
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    from drill_twin.cli.main import add_speed_options, positive_float
+    p = sub.add_parser(
+        'lab', help='run the simulated lab (drive, rig, DAQ, twin, analysis, recorder)',
+        description=__doc__.split('\n\n')[1])
+    p.add_argument('--duration', type=positive_float, default=60.0, metavar='S',
+                   help='length of the speed profile, s (default 60)')
+    add_speed_options(p)
+    p.add_argument('--config', metavar='PARAMS.yaml',
+                   help='ROS 2 parameter file for the nodes (default: the installed '
+                   'config/lab.yaml; "none" for the built-in defaults)')
+    p.add_argument('--set', action='append', default=[], metavar='KEY=VALUE',
+                   help='model parameter for rig and twin (repeatable)')
+    p.add_argument('--rig-set', action='append', default=[], metavar='KEY=VALUE')
+    p.add_argument('--twin-set', action='append', default=[], metavar='KEY=VALUE')
+    p.add_argument('--record', metavar='FILE.mcap', help='record every topic to this file')
+    p.add_argument('--overwrite', action='store_true', help='replace an existing recording')
+    p.add_argument('--report', metavar='DIR',
+                   help='analysis report directory (default: FILE_report next to --record)')
+    p.add_argument('--no-report', action='store_true', help='skip the analysis report')
+    p.add_argument('--replay', metavar='FILE',
+                   help='drive the twin from a recorded experiment instead of the rig')
+    p.add_argument('--rate', type=positive_float, default=1.0,
+                   help='replay speed factor (with --replay)')
+    p.add_argument('--executor', choices=('events', 'single', 'multi'), default='events')
+    p.add_argument('--domain-id', type=int, metavar='N',
+                   help='ROS_DOMAIN_ID for this lab (default: the environment\'s)')
+    p.set_defaults(func=cmd_lab)
+
+
+def _overrides(items: list[str]) -> list:
+    from rclpy.parameter import Parameter
+
+    from drill_twin.config import parse_set
+    return [Parameter(k, value=v) for k, v in parse_set(items).items()]
+
+
+def cmd_lab(args: argparse.Namespace) -> int:
+    from drill_twin.config import Config
+    from drill_twin.errors import ConfigError
+    if args.domain_id is not None:
+        if not 0 <= args.domain_id <= 232:
+            raise ConfigError(f'--domain-id {args.domain_id} is out of range: [0, 232]')
+        os.environ['ROS_DOMAIN_ID'] = str(args.domain_id)
+    # keep the lab's DDS traffic on this computer unless the user chose otherwise
+    os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+    if args.record and os.path.exists(args.record) and not args.overwrite:
+        raise ConfigError(f'refusing to overwrite existing recording {args.record!r} '
+                          f'(--overwrite replaces it)')
+    if args.replay:
+        result = _run_replay(args)
+    else:
+        from drill_twin.cli.main import profile_from_args
+        from drill_twin.studies.simulate import check_profile
+        cfg = Config()
+        profile = profile_from_args(args, cfg, args.duration)
+        check_profile(cfg, profile)
+        result = _run_live(args, profile)
+    _print_result(result)
+    if args.record and not args.no_report:
+        from drill_twin.cli.main import main as cli_main
+        report = args.report or str(Path(args.record).with_suffix('')) + '_report'
+        rc = cli_main(['analyze', args.record, '--out', report])
+        if rc != 0:
+            return rc
+        print(f'report: {report}/report.md')
+    return 0
+
+
+def _context(args):
+    import rclpy
+    from rclpy.signals import SignalHandlerOptions
+
+    from drill_twin.resources import config_file
+    if args.config is None:
+        args.config = config_file('lab.yaml')
+    elif args.config == 'none':
+        args.config = None
+    ros_args = ['--ros-args', '--params-file', args.config] if args.config else []
+    if args.config and not os.path.exists(args.config):
+        from drill_twin.errors import ConfigError
+        raise ConfigError(f'--config {args.config!r}: no such file')
+    ctx = rclpy.Context()
+    rclpy.init(args=['drill-twin-lab'] + ros_args, context=ctx,
+               signal_handler_options=SignalHandlerOptions.NO)
+    return ctx
+
+
+def _spin(executor, ctx, until, timeout: float) -> bool:
+    """Spin until ``until()`` or SIGINT/SIGTERM or ``timeout`` s; True if ``until`` held."""
+    from rclpy.task import Future
+    stop = threading.Event()
+    previous = {s: signal.signal(s, lambda *_: stop.set())
+                for s in (signal.SIGINT, signal.SIGTERM)}
+    never = Future()
+    deadline = time.monotonic() + timeout
+    try:
+        while not stop.is_set() and ctx.ok() and not until() \
+                and time.monotonic() < deadline:
+            executor.spin_until_future_complete(never, timeout_sec=0.1)
+    finally:
+        for s, h in previous.items():
+            signal.signal(s, h)
+    return until()
+
+
+def _run_live(args, profile) -> dict:
+    import rclpy
+    from rclpy.parameter import Parameter
+
+    from drill_twin.nodes._common import make_executor
+    from drill_twin.nodes.operator import OperatorNode, PerformanceMonitor
+    from drill_twin.nodes.rig import RigNode
+    from drill_twin.nodes.sensors import AccelerometerNode, StrainGaugeNode
+    from drill_twin.nodes.servo_drive import ServoDriveNode
+    from drill_twin.nodes.twin import TwinNode
+    ctx = _context(args)
+    lab = None
+    try:
+        common = _overrides(args.set)
+        lab = _Composition(make_executor(args.executor, context=ctx))
+        executor, add = lab.executor, lab.add
+        recorder = lab.recorder(ctx, args)
+        drive = add(ServoDriveNode(context=ctx))
+        add(RigNode(context=ctx, parameter_overrides=common + _overrides(args.rig_set)))
+        add(AccelerometerNode(context=ctx, parameter_overrides=_sensor_overrides(args)))
+        add(StrainGaugeNode(context=ctx, parameter_overrides=_sensor_overrides(args)))
+        add(TwinNode(context=ctx, parameter_overrides=common + _overrides(args.twin_set)))
+        analysis = _analysis_node(ctx)
+        if analysis is not None:
+            add(analysis)
+        monitor = add(PerformanceMonitor(context=ctx))
+        # let the recorder and every subscriber discover the publishers first
+        _spin(executor, ctx, lambda: False, 1.5 if recorder else 0.5)
+        operator = add(OperatorNode(profile, args.duration, context=ctx))
+        t0 = time.monotonic()
+        finished = _spin(executor, ctx, lambda: operator.done, args.duration + 30.0)
+        _spin(executor, ctx, lambda: False, 0.3)       # last messages in flight
+        wall = time.monotonic() - t0
+        return {'mode': 'live', 'finished': finished, 'wall_s': wall,
+                'commands': operator.commands_sent, 'drive_rejected': drive.rejected,
+                **monitor.summary(),
+                'recorded': dict(recorder.message_counts) if recorder else None,
+                'record': args.record}
+    finally:
+        if lab is not None:
+            lab.shutdown()
+        rclpy.try_shutdown(context=ctx)
+
+
+class _Composition:
+    """The nodes of one lab run in one executor; closed (final publications) together."""
+
+    def __init__(self, executor):
+        self.executor = executor
+        self.nodes: list = []
+
+    def add(self, node):
+        self.nodes.append(node)
+        self.executor.add_node(node)
+        return node
+
+    def shutdown(self) -> None:
+        """The drive ramps to rest first, then every node closes (final publications)."""
+        from drill_twin.nodes._common import close_nodes, stop_nodes
+        stop_nodes(self.nodes)
+        close_nodes(self.nodes, self.executor)
+
+    def recorder(self, ctx, args, *extra):
+        """The recorder node if ``--record`` was given, else None."""
+        if not args.record:
+            return None
+        from rclpy.parameter import Parameter
+
+        from drill_twin.nodes.recorder import RecorderNode
+        return self.add(RecorderNode(context=ctx, parameter_overrides=[
+            Parameter('output', value=args.record),
+            Parameter('overwrite', value=bool(args.overwrite)), *extra]))
+
+
+def _sensor_overrides(args) -> list:
+    from drill_twin.config import parse_set
+    from rclpy.parameter import Parameter
+    vals = {**parse_set(args.set), **parse_set(args.rig_set)}
+    return [Parameter(k, value=v) for k, v in vals.items() if k.startswith('sensors.')]
+
+
+def _analysis_node(ctx, sim_time: bool = False):
+    try:
+        from drill_twin.nodes.analysis import AnalysisNode
+    except ImportError:
+        return None
+    from rclpy.parameter import Parameter
+    overrides = [Parameter('use_sim_time', value=True)] if sim_time else []
+    return AnalysisNode(context=ctx, parameter_overrides=overrides)
+
+
+def _run_replay(args) -> dict:
+    import rclpy
+    from rclpy.parameter import Parameter
+
+    from drill_twin.recording.mcap_io import summary
+    from drill_twin.nodes._common import make_executor
+    from drill_twin.nodes.operator import PerformanceMonitor
+    from drill_twin.nodes.replay import ReplayNode
+    from drill_twin.nodes.twin import TwinNode
+    info = summary(args.replay) if not os.path.isdir(args.replay) else {'topics': {}}
+    if info['topics'] and '/drive/state' not in info['topics']:
+        from drill_twin.errors import RecordingError
+        raise RecordingError(f'{args.replay}: no /drive/state topic: the twin needs the '
+                             'measured drive speed')
+    ctx = _context(args)
+    lab = None
+    sim = Parameter('use_sim_time', value=True)
+    try:
+        lab = _Composition(make_executor(args.executor, context=ctx))
+        executor, add = lab.executor, lab.add
+        recorder = lab.recorder(ctx, args, sim,
+                                Parameter('exclude', Parameter.Type.STRING_ARRAY, ['/clock']))
+        add(TwinNode(context=ctx, parameter_overrides=[sim] + _overrides(args.set)
+                     + _overrides(args.twin_set)))
+        monitor = add(PerformanceMonitor(prefixes=('twin',), context=ctx,
+                                         parameter_overrides=[sim]))
+        analysis = _analysis_node(ctx, sim_time=True)
+        if analysis is not None:
+            add(analysis)
+        replay = add(ReplayNode(context=ctx, parameter_overrides=[
+            Parameter('file', value=str(args.replay)), Parameter('clock', value=True),
+            Parameter('rate', value=float(args.rate)),
+            Parameter('topics', Parameter.Type.STRING_ARRAY, list(MEASURED_TOPICS))]))
+        _spin(executor, ctx, lambda: False, 1.5)
+        t0 = time.monotonic()
+        replay.start()
+        finished = _spin(executor, ctx, replay.finished.is_set,
+                         (replay.replayer.end_ns - replay.replayer.start_ns) * 1e-9
+                         / args.rate + 60.0)
+        _spin(executor, ctx, lambda: False, 0.5)
+        if replay.error:
+            raise replay.error
+        return {'mode': 'replay', 'finished': finished, 'wall_s': time.monotonic() - t0,
+                'replayed': dict(replay.replayer.stats.published),
+                'lateness': replay.replayer.stats.lateness_summary(), **monitor.summary(),
+                'recorded': dict(recorder.message_counts) if recorder else None,
+                'record': args.record}
+    finally:
+        if lab is not None:
+            lab.shutdown()
+        rclpy.try_shutdown(context=ctx)
+
+
+def _print_result(r: dict) -> None:
+    print(f'lab ({r["mode"]}): {"completed" if r["finished"] else "STOPPED EARLY"} in '
+          f'{r["wall_s"]:.1f} s wall time')
+    for key in ('rig', 'twin'):
+        if r.get(key):
+            shown = ', '.join(f'{k} {v:.3g}' if isinstance(v, float) and math.isfinite(v)
+                              else f'{k} {v}' for k, v in r[key].items())
+            print(f'  {key}: {shown}')
+    if r.get('replayed'):
+        print(f'  replayed: {sum(r["replayed"].values())} messages; lateness '
+              f'median {r["lateness"]["median_ms"]:.3f} ms, p99 {r["lateness"]["p99_ms"]:.2f} ms')
+    if r.get('recorded') is not None:
+        print(f'  recorded to {r["record"]}:')
+        for topic, n in sorted(r['recorded'].items()):
+            print(f'    {topic:<26} {n:>8}')
+    sys.stdout.flush()

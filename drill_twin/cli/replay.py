@@ -1,0 +1,119 @@
+"""``drill-twin replay``: republish a recording on its topics, with its timing."""
+from __future__ import annotations
+
+import argparse
+from collections.abc import Callable
+import sys
+import threading
+import warnings
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    from drill_twin.cli.main import positive_float
+    p = sub.add_parser(
+        'replay', help='republish a recording (MCAP or rosbag2 bag directory)',
+        description='Republish the recorded topics with their original timing (the ROS '
+        'executable `replay` does the same with -p parameters). Pause/resume: call the '
+        'service /replay/pause (std_srvs/SetBool).')
+    p.add_argument('file', metavar='FILE', help='.mcap file or rosbag2 bag directory')
+    p.add_argument('--rate', type=positive_float, default=1.0, help='speed factor')
+    p.add_argument('--loop', action='store_true', help='start again at the end')
+    p.add_argument('--start-offset', type=float, default=0.0, metavar='S',
+                   help='skip the first S seconds')
+    p.add_argument('--duration', type=positive_float, metavar='S', help='play S seconds')
+    p.add_argument('--topics', nargs='+', metavar='TOPIC', help='only these topics')
+    p.add_argument('--exclude', nargs='+', default=[], metavar='TOPIC',
+                   help='leave these topics out')
+    p.add_argument('--remap', nargs='+', default=[], metavar='FROM:=TO',
+                   help='publish a topic under another name')
+    p.add_argument('--clock', action='store_true',
+                   help='publish /clock (for nodes with use_sim_time)')
+    p.add_argument('--timing', choices=('log', 'stamp'), default='log',
+                   help='schedule by log time (default) or by header stamp')
+    p.add_argument('--paused', action='store_true', help='start paused')
+    p.add_argument('--no-progress', action='store_true')
+    p.set_defaults(func=cmd_replay)
+
+
+def replay_parameters(args: argparse.Namespace) -> list:
+    from rclpy.parameter import Parameter
+    params = [Parameter('file', value=str(args.file)),
+              Parameter('rate', value=float(args.rate)),
+              Parameter('loop', value=bool(args.loop)),
+              Parameter('start_offset', value=float(args.start_offset)),
+              Parameter('duration', value=float(args.duration or 0.0)),
+              Parameter('clock', value=bool(args.clock)),
+              Parameter('timing', value=args.timing),
+              Parameter('start_paused', value=bool(args.paused))]
+    for name in ('topics', 'exclude', 'remap'):
+        values = getattr(args, name) or []
+        if values:
+            params.append(Parameter(name, Parameter.Type.STRING_ARRAY, list(values)))
+    return params
+
+
+def _warning_printer() -> Callable[..., None]:
+    """``warnings.showwarning`` as one line per warning, each message once (the summary and
+    the replay read a damaged file twice)."""
+    seen: set[str] = set()
+
+    def show(message, category, filename, lineno, file=None, line=None) -> None:
+        text = str(message)
+        if text not in seen:
+            seen.add(text)
+            print(f'drill-twin replay: warning: {text}', file=sys.stderr)
+    return show
+
+
+def cmd_replay(args: argparse.Namespace) -> int:
+    previous = warnings.showwarning
+    warnings.showwarning = _warning_printer()
+    try:
+        return _replay(args)
+    finally:
+        warnings.showwarning = previous
+
+
+def _replay(args: argparse.Namespace) -> int:
+    import rclpy
+    from rclpy.signals import SignalHandlerOptions
+    from drill_twin.nodes._common import close_nodes, make_executor, spin_until_stopped
+    from drill_twin.nodes.replay import ReplayNode
+    context = rclpy.Context()
+    rclpy.init(context=context, signal_handler_options=SignalHandlerOptions.NO)
+    stop = threading.Event()
+    node = executor = None
+    try:
+        node = ReplayNode(context=context, parameter_overrides=replay_parameters(args))
+        executor = make_executor('events', context=context)
+        executor.add_node(node)
+        node.start()
+        bar = None
+        if not args.no_progress and sys.stderr.isatty():
+            from tqdm import tqdm
+            bar = tqdm(total=100, desc='replay', unit='%', file=sys.stderr)
+
+        def watch() -> None:
+            while not node.finished.wait(0.25):
+                if bar is not None:
+                    bar.update(int(100 * node.replayer.progress) - bar.n)
+            stop.set()
+
+        threading.Thread(target=watch, daemon=True).start()
+        try:
+            spin_until_stopped(executor, stop, context=context)
+        except KeyboardInterrupt:
+            pass
+        if bar is not None:
+            bar.close()
+        stats = node.replayer.stats
+        late = stats.lateness_summary()
+        print(f'replayed {sum(stats.published.values())} messages on '
+              f'{len(stats.published)} topics in {stats.wall_s:.2f} s; schedule lateness '
+              f'median {late["median_ms"]:.3f} ms, p99 {late["p99_ms"]:.2f} ms')
+        if node.error:
+            raise node.error
+        return 0
+    finally:
+        close_nodes([node] if node else [], executor)
+        rclpy.try_shutdown(context=context)

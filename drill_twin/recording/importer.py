@@ -1,0 +1,380 @@
+"""Import DAQ time series (CSV, MATLAB .mat) into contract MCAP recordings.
+
+A mapping (YAML) says where time comes from and which column (CSV) or variable (MAT)
+feeds which topic field, with its unit::
+
+    time: {column: t, unit: s}          # or: time: {rate: 1000.0}  (Hz, first sample at 0)
+    start_time: 2019-03-01T10:00:00Z    # optional stamp of t = 0 (default: the epoch)
+    topics:
+      /rig/accel:   {x: {column: ax, unit: g}, y: {column: ay, unit: g}, frame_id: stator}
+      /rig/torque:  {z: {column: torque, unit: N*mm}}
+      /drive/state: {velocity: {column: speed, unit: rpm}}        # angle integrated if absent
+      /rig/truth:   {x: {column: dx, unit: mm}, y: {column: dy, unit: mm}}
+
+Each field takes ``unit`` (one of :data:`UNITS` for its quantity) and optionally ``scale``
+(a calibration factor applied before the unit conversion, e.g. V -> g). Errors name the
+mapping entry, the column and what was expected.
+"""
+from __future__ import annotations
+
+import csv
+import datetime as _dt
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Mapping
+
+import numpy as np
+import yaml
+
+from drill_twin.contract import DRIVE_JOINT, ROTOR_JOINTS, STATOR_FRAME, TOPICS, split_ns
+from drill_twin.errors import DrillTwinError
+from drill_twin.studies.simulate import imu
+
+G = 9.80665
+#: Stamps must fit builtin_interfaces/Time (int32 seconds) and MCAP (unsigned) log times.
+MAX_STAMP_NS = (2 ** 31 - 1) * 1_000_000_000
+
+# quantity -> unit -> factor to SI
+UNITS: dict[str, dict[str, float]] = {
+    'time': {'s': 1.0, 'ms': 1e-3, 'us': 1e-6, 'ns': 1e-9},
+    'acceleration': {'m/s^2': 1.0, 'mm/s^2': 1e-3, 'g': G},
+    'length': {'m': 1.0, 'mm': 1e-3, 'um': 1e-6},
+    'velocity': {'m/s': 1.0, 'mm/s': 1e-3},
+    'angle': {'rad': 1.0, 'deg': math.pi / 180, 'rev': 2 * math.pi},
+    'angular_velocity': {'rad/s': 1.0, 'rpm': math.pi / 30, 'Hz': 2 * math.pi,
+                         'deg/s': math.pi / 180},
+    'torque': {'N*m': 1.0, 'N*mm': 1e-3},
+    'force': {'N': 1.0, 'kN': 1e3},
+}
+
+# topic -> field -> quantity (fields a mapping may fill)
+FIELDS: dict[str, dict[str, str]] = {
+    '/rig/accel': {'x': 'acceleration', 'y': 'acceleration'},
+    '/twin/accel': {'x': 'acceleration', 'y': 'acceleration'},
+    '/rig/torque': {'z': 'torque'},
+    '/drive/state': {'position': 'angle', 'velocity': 'angular_velocity', 'effort': 'torque'},
+    '/drive/command': {'data': 'angular_velocity'},
+    '/rig/truth': {'x': 'length', 'y': 'length', 'twist': 'angle', 'vx': 'velocity',
+                   'vy': 'velocity', 'twist_rate': 'angular_velocity'},
+    '/twin/mud_force': {'x': 'force', 'y': 'force'},
+    '/twin/contact_force': {'x': 'force', 'y': 'force'},
+}
+
+
+class ImportFailed(DrillTwinError):
+    """A DAQ file or its mapping cannot be imported (the message says what and where)."""
+
+
+@dataclass(frozen=True)
+class Table:
+    """Columns of a DAQ file as float arrays of equal length.
+
+    ``duplicates``: column names the file has more than once (refused when used);
+    ``skipped``: variables that are not numeric vectors, with what they are (.mat).
+    """
+
+    columns: dict[str, np.ndarray]
+    source: str
+    duplicates: frozenset = frozenset()
+    skipped: Mapping[str, str] = field(default_factory=dict)
+
+    def get(self, name: Any, where: str) -> np.ndarray:
+        if isinstance(name, (int, float)) and not isinstance(name, bool):
+            name = str(name)           # a YAML number naming a header such as 1 or 2.5
+        if not isinstance(name, str):
+            raise ImportFailed(f'{where}: column {name!r} must be a column name (a string)')
+        if name in self.duplicates:
+            raise ImportFailed(f'{where}: column {name!r} appears more than once in '
+                               f'{self.source}; rename one of them')
+        if name not in self.columns:
+            avail = ', '.join(sorted(self.columns)) or 'none'
+            hint = f'; {name!r} is {self.skipped[name]}' if name in self.skipped else ''
+            raise ImportFailed(f'{where}: column {name!r} not found in {self.source} '
+                               f'(available: {avail}{hint})')
+        return self.columns[name]
+
+
+def read_csv(path: Path) -> Table:
+    """A CSV with one header row of column names; numbers only below it."""
+    try:
+        # utf-8-sig: Excel's "CSV UTF-8" starts with a byte-order mark
+        with open(path, newline='', encoding='utf-8-sig') as f:
+            sample = f.read(4096)
+            f.seek(0)
+            try:
+                dialect = csv.Sniffer().sniff(sample, delimiters=',;\t')
+            except csv.Error:
+                dialect = csv.excel
+            reader = csv.reader(f, dialect)
+            header = next(reader, None)
+            if not header:
+                raise ImportFailed(f'{path}: empty CSV file (expected a header row)')
+            names = [h.strip() for h in header]
+            rows = []
+            for lineno, row in enumerate(reader, start=2):
+                if not row or all(not c.strip() for c in row):
+                    continue
+                if len(row) != len(names):
+                    raise ImportFailed(f'{path}, line {lineno}: {len(row)} values for '
+                                       f'{len(names)} columns')
+                try:
+                    rows.append([float(c) for c in row])
+                except ValueError:
+                    raise ImportFailed(f'{path}, line {lineno}: not a number in '
+                                       f'{_short(row)}') from None
+    except OSError as exc:
+        raise ImportFailed(f'cannot read {path}: {exc.strerror}') from None
+    except UnicodeDecodeError as exc:
+        raise ImportFailed(f'{path}: not UTF-8 text (byte 0x{exc.object[exc.start]:02x} at '
+                           f'offset {exc.start}); save it as CSV UTF-8') from None
+    except csv.Error as exc:
+        raise ImportFailed(f'{path}: not a readable CSV file ({exc})') from None
+    if not rows:
+        raise ImportFailed(f'{path}: no data rows below the header')
+    data = np.array(rows, dtype=float)
+    dups = frozenset(n for n in names if names.count(n) > 1)
+    return Table({n: data[:, i] for i, n in enumerate(names)}, str(path), dups)
+
+
+def _short(row: list[str], limit: int = 200) -> str:
+    text = repr(row)
+    return text if len(text) <= limit else text[:limit] + '...'
+
+
+def read_mat(path: Path) -> Table:
+    """A MATLAB v4/v5/v7 .mat file: every numeric vector variable becomes a column."""
+    from scipy.io import loadmat
+    try:
+        raw = loadmat(path, squeeze_me=True)
+    except NotImplementedError:
+        raise ImportFailed(f'{path}: MATLAB v7.3 (HDF5) files are not supported; save with '
+                           f"save(..., '-v7') or export CSV") from None
+    except Exception as exc:  # scipy raises anything (zlib.error, IndexError...) on bad bytes
+        raise ImportFailed(f'{path}: not a readable MATLAB file ({type(exc).__name__}: '
+                           f'{exc})') from None
+    cols, skipped = {}, {}
+    for name, value in raw.items():
+        if name.startswith('__'):
+            continue
+        arr = np.asarray(value)
+        if arr.dtype.kind in 'fiu' and arr.ndim == 1 and arr.size > 1:
+            cols[name] = arr.astype(float)
+        else:
+            skipped[name] = f'not a numeric vector ({arr.dtype}, shape {arr.shape})'
+    if not cols:
+        raise ImportFailed(f'{path}: no numeric vector variables')
+    return Table(cols, str(path), skipped=skipped)
+
+
+def read_table(path: str | Path) -> Table:
+    """Read a .csv or .mat DAQ file."""
+    path = Path(path)
+    if not path.exists():
+        raise ImportFailed(f'{path}: no such file')
+    if path.suffix.lower() == '.csv':
+        return read_csv(path)
+    if path.suffix.lower() == '.mat':
+        return read_mat(path)
+    raise ImportFailed(f'{path}: unknown file type {path.suffix!r} (expected .csv or .mat)')
+
+
+def load_mapping(path: str | Path) -> dict[str, Any]:
+    try:
+        tree = yaml.safe_load(Path(path).read_text(encoding='utf-8'))
+    except OSError as exc:
+        raise ImportFailed(f'cannot read mapping {path}: {exc.strerror}') from None
+    except UnicodeDecodeError:
+        raise ImportFailed(f'mapping {path} is not UTF-8 text') from None
+    except yaml.YAMLError as exc:  # its message spans lines; the CLI prints one
+        raise ImportFailed(f'mapping {path} is not valid YAML: '
+                           f'{" ".join(str(exc).split())}') from None
+    if not isinstance(tree, Mapping) or 'topics' not in tree or 'time' not in tree:
+        raise ImportFailed(f'mapping {path} needs a "time" entry and a "topics" mapping')
+    return dict(tree)
+
+
+def _factor(where: str, spec: Mapping[str, Any], quantity: str) -> float:
+    unit = spec.get('unit')
+    table = UNITS[quantity]
+    if unit is not None and not isinstance(unit, str):
+        raise ImportFailed(f'{where}: unit {unit!r} must be a string; allowed for '
+                           f'{quantity}: {", ".join(table)}')
+    if unit is None:
+        raise ImportFailed(f'{where}: no unit given (allowed for {quantity}: '
+                           f'{", ".join(table)})')
+    if unit not in table:
+        other = [q for q, t in UNITS.items() if unit in t]
+        hint = f' ({unit!r} is a {other[0]} unit)' if other else ''
+        raise ImportFailed(f'{where}: unit {unit!r} is not a {quantity} unit{hint}; '
+                           f'allowed: {", ".join(table)}')
+    scale = spec.get('scale', 1.0)
+    if not isinstance(scale, (int, float)) or isinstance(scale, bool) or \
+            not math.isfinite(scale):
+        raise ImportFailed(f'{where}: scale {scale!r} must be a finite number')
+    return float(scale) * table[unit]
+
+
+def _time_ns(mapping: Mapping[str, Any], table: Table, n: int) -> np.ndarray:
+    spec = mapping['time']
+    if not isinstance(spec, Mapping):
+        raise ImportFailed('time: expected {column: NAME, unit: s} or {rate: HZ}')
+    start = mapping.get('start_time', 0)
+    if isinstance(start, (_dt.datetime, _dt.date)):
+        if not isinstance(start, _dt.datetime):
+            start = _dt.datetime(start.year, start.month, start.day)
+        if start.tzinfo is None:
+            start = start.replace(tzinfo=_dt.timezone.utc)
+        start_ns = int(start.timestamp()) * 1_000_000_000
+    elif isinstance(start, (int, float)) and not isinstance(start, bool) \
+            and math.isfinite(start):
+        start_ns = int(start * 1e9)
+    else:
+        raise ImportFailed(f'start_time {start!r}: expected an ISO date-time or seconds')
+    if 'rate' in spec:
+        rate = spec['rate']
+        if not isinstance(rate, (int, float)) or isinstance(rate, bool) or not rate > 0 \
+                or not math.isfinite(rate):
+            raise ImportFailed(f'time.rate {rate!r} must be a positive number of Hz')
+        rel = np.arange(n) * 1e9 / rate
+        _check_stamps(start_ns, float(rel[-1]) if n else 0.0, 'time.rate')
+        return start_ns + np.round(rel).astype(np.int64)
+    col = spec.get('column')
+    if col is None:
+        raise ImportFailed('time: give either column (with unit) or rate')
+    with np.errstate(over='ignore', invalid='ignore'):
+        t = table.get(col, 'time.column') * _factor('time', spec, 'time')
+    if not np.all(np.isfinite(t)):
+        bad = int(np.nonzero(~np.isfinite(t))[0][0])
+        raise ImportFailed(f'time column {col!r}: non-finite value at row {bad}')
+    d = np.diff(t)
+    if np.any(d <= 0):
+        bad = int(np.nonzero(d <= 0)[0][0])
+        raise ImportFailed(f'time column {col!r} is not strictly increasing at row {bad + 1}'
+                           f' ({float(t[bad])!r} s then {float(t[bad + 1])!r} s)')
+    with np.errstate(over='ignore', invalid='ignore'):
+        rel = (t - t[0]) * 1e9
+    _check_stamps(start_ns, float(rel[-1]), f'time column {col!r}')
+    return start_ns + np.round(rel).astype(np.int64)
+
+
+def _check_stamps(start_ns: int, span_ns: float, where: str) -> None:
+    """Refuse stamps outside [1970, 2038): int32 seconds of builtin_interfaces/Time."""
+    if not (0 <= start_ns and math.isfinite(span_ns) and start_ns + span_ns <= MAX_STAMP_NS):
+        raise ImportFailed(
+            f'{where}: stamps from start_time ({start_ns * 1e-9:g} s) to '
+            f'{(start_ns + span_ns) * 1e-9:g} s are outside 0 .. {MAX_STAMP_NS * 1e-9:g} s '
+            '(1970-01-01 .. 2038-01-19, the range of a ROS 2 stamp)')
+
+
+def convert(table: Table, mapping: Mapping[str, Any]) -> dict[str, dict[str, np.ndarray]]:
+    """Validate the mapping against the table; return SI arrays per topic and field."""
+    topics = mapping['topics']
+    if not isinstance(topics, Mapping) or not topics:
+        raise ImportFailed('topics: expected a mapping of topic -> fields')
+    used = []
+    out: dict[str, dict[str, np.ndarray]] = {}
+    for topic, fields in topics.items():
+        if topic not in FIELDS:
+            raise ImportFailed(f'topics: {topic!r} cannot be imported '
+                               f'(supported: {", ".join(FIELDS)})')
+        if not isinstance(fields, Mapping):
+            raise ImportFailed(f'{topic}: expected a mapping of field -> column spec')
+        out[topic] = {}
+        for name, spec in fields.items():
+            if name == 'frame_id':
+                if not isinstance(spec, str):
+                    raise ImportFailed(f'{topic}.frame_id: {spec!r} must be a string')
+                continue
+            where = f'{topic}.{name}'
+            if name not in FIELDS[topic]:
+                raise ImportFailed(f'{where}: unknown field (allowed: '
+                                   f'{", ".join(FIELDS[topic])}, frame_id)')
+            if not isinstance(spec, Mapping) or 'column' not in spec:
+                raise ImportFailed(f'{where}: expected {{column: NAME, unit: UNIT}}')
+            values = table.get(spec['column'], where)
+            used.append(str(spec['column']))
+            factor = _factor(where, spec, FIELDS[topic][name])
+            if not np.all(np.isfinite(values)):
+                bad = int(np.nonzero(~np.isfinite(values))[0][0])
+                raise ImportFailed(f'{where}: column {spec["column"]!r} has a non-finite '
+                                   f'value at row {bad}')
+            with np.errstate(over='ignore', invalid='ignore'):
+                si = values * factor
+            if not np.all(np.isfinite(si)):
+                bad = int(np.nonzero(~np.isfinite(si))[0][0])
+                raise ImportFailed(f'{where}: column {spec["column"]!r} value '
+                                   f'{float(values[bad])!r} at row {bad} overflows in the '
+                                   f'conversion to SI (x {factor:g})')
+            out[topic][name] = si
+        if not out[topic]:
+            raise ImportFailed(f'{topic}: no fields mapped (allowed: '
+                               f'{", ".join(FIELDS[topic])})')
+    time_col = mapping['time'].get('column') if isinstance(mapping['time'], Mapping) else None
+    names = used + ([str(time_col)] if isinstance(time_col, (str, int, float)) else [])
+    sizes = {n: table.columns[n].size for n in names if n in table.columns}
+    if len(set(sizes.values())) > 1:
+        listing = ', '.join(f'{n}: {s}' for n, s in sizes.items())
+        raise ImportFailed(f'{table.source}: columns have unequal lengths ({listing})')
+    return out
+
+
+def _header(t_ns: int, frame: str) -> dict:
+    sec, nsec = split_ns(t_ns)
+    return {'stamp': {'sec': sec, 'nanosec': nsec}, 'frame_id': frame}
+
+
+def prepare(path: str | Path, mapping: Mapping[str, Any]
+            ) -> tuple[dict[str, dict[str, np.ndarray]], np.ndarray]:
+    """Read and check everything: (SI arrays per topic and field, stamps in ns)."""
+    table = read_table(path)
+    try:
+        data = convert(table, mapping)
+        n = len(next(iter(next(iter(data.values())).values())))
+        return data, _time_ns(mapping, table, n)
+    except ImportFailed as exc:  # name the file in every message
+        if table.source in str(exc):
+            raise
+        raise ImportFailed(f'{table.source}: {exc}') from None
+
+
+def import_file(path: str | Path, mapping: Mapping[str, Any], sink,
+                prepared: tuple | None = None) -> dict[str, int]:
+    """Convert a DAQ file into contract messages written to ``sink``; returns counts."""
+    data, t_ns = prepared or prepare(path, mapping)
+    n = t_ns.size
+    counts: dict[str, int] = {}
+    topics = mapping['topics']
+    for topic, fields in data.items():
+        sink.add_channel(topic, TOPICS[topic])
+        frame = topics[topic].get('frame_id', STATOR_FRAME) if isinstance(
+            topics[topic], Mapping) else STATOR_FRAME
+        if topic == '/drive/state' and 'position' not in fields and 'velocity' in fields:
+            dt = np.diff(t_ns) * 1e-9
+            w = fields['velocity']
+            fields['position'] = np.concatenate([[0.0], np.cumsum(0.5 * (w[1:] + w[:-1]) * dt)])
+        for i in range(n):
+            ts = int(t_ns[i])
+            f = {k: float(v[i]) for k, v in fields.items()}
+            if topic in ('/rig/accel', '/twin/accel'):
+                msg = imu(ts, frame, f.get('x', 0.0), f.get('y', 0.0), 0.0)
+            elif topic in ('/rig/torque', '/twin/mud_force', '/twin/contact_force'):
+                msg = {'header': _header(ts, frame if topic != '/rig/torque' else 'shaft'),
+                       'wrench': {'force': {'x': f.get('x', 0.0), 'y': f.get('y', 0.0),
+                                            'z': 0.0},
+                                  'torque': {'x': 0.0, 'y': 0.0, 'z': f.get('z', 0.0)}}}
+            elif topic == '/drive/state':
+                msg = {'header': _header(ts, ''), 'name': [DRIVE_JOINT],
+                       'position': [f.get('position', 0.0)],
+                       'velocity': [f.get('velocity', 0.0)], 'effort': [f.get('effort', 0.0)]}
+            elif topic == '/drive/command':
+                msg = {'data': f['data']}
+            else:  # /rig/truth
+                msg = {'header': _header(ts, STATOR_FRAME), 'name': list(ROTOR_JOINTS),
+                       'position': [f.get('x', 0.0), f.get('y', 0.0), f.get('twist', 0.0)],
+                       'velocity': [f.get('vx', 0.0), f.get('vy', 0.0),
+                                    f.get('twist_rate', 0.0)],
+                       'effort': []}
+            sink.write(topic, msg, ts, ts)
+        counts[topic] = n
+    return counts

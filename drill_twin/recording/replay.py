@@ -1,0 +1,334 @@
+"""Replay of recordings in wall time (ROS-free: the node supplies the publish callbacks).
+
+:class:`Replayer` reads a recording (our MCAP, a rosbag2 MCAP or a bag directory) without
+decoding it and calls ``publish(topic, type_name, cdr_bytes)`` for each message when it is
+due: at ``wall0 + (t - t_first) / rate``, where ``t`` is the message's log time or its
+``header.stamp`` (``timing='stamp'``; messages without a header keep their log time).
+Late messages go out at once (never dropped); pauses shift the schedule. With a clock
+callback, the recording time is also announced every ``clock_period`` s of wall time (what
+``/clock`` carries for nodes with ``use_sim_time``).
+"""
+from __future__ import annotations
+
+import heapq
+import itertools
+import math
+import queue
+import threading
+import time
+import warnings
+from dataclasses import dataclass, field
+from typing import Callable, Optional, Sequence
+
+import numpy as np
+
+from drill_twin.errors import ConfigError, RecordingError
+from drill_twin.recording.mcap_io import header_stamp_ns, iter_raw, resolve_recording, summary
+
+#: With timing='stamp', messages are reordered by stamp within this much recording time.
+REORDER_NS = 500_000_000
+
+
+@dataclass(frozen=True)
+class ReplayOptions:
+    """What and how to replay.
+
+    ``rate``: playback speed factor (> 0); ``loop``: start again at the end;
+    ``start_offset`` / ``duration``: window in s from the recording's first message
+    (``duration`` None = to the end); ``topics`` (None = all) and ``exclude``: recorded
+    topic names; ``remap``: recorded name -> published name; ``timing``: 'log' or 'stamp';
+    ``clock_period``: /clock interval in wall s.
+    """
+
+    rate: float = 1.0
+    loop: bool = False
+    start_offset: float = 0.0
+    duration: Optional[float] = None
+    topics: Optional[Sequence[str]] = None
+    exclude: Sequence[str] = ()
+    remap: dict = field(default_factory=dict)
+    timing: str = 'log'
+    clock_period: float = 0.01
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.rate) and 0 < self.rate <= 1000):
+            raise ConfigError(f'rate = {self.rate!r} is out of range: allowed (0, 1000]')
+        if not (math.isfinite(self.start_offset) and self.start_offset >= 0):
+            raise ConfigError(f'start_offset = {self.start_offset!r} is out of range: '
+                              f'allowed [0, inf) s')
+        if self.duration is not None and not (math.isfinite(self.duration)
+                                              and self.duration > 0):
+            raise ConfigError(f'duration = {self.duration!r} is out of range: allowed '
+                              f'(0, inf) s')
+        if self.timing not in ('log', 'stamp'):
+            raise ConfigError(f"timing = {self.timing!r} is invalid: 'log' or 'stamp'")
+        if not (math.isfinite(self.clock_period) and self.clock_period > 0):
+            raise ConfigError(f'clock_period = {self.clock_period!r} must be > 0 s')
+
+
+def parse_remap(items: Sequence[str]) -> dict:
+    """``['/rig/accel:=/old/accel']`` -> ``{'/rig/accel': '/old/accel'}``."""
+    out = {}
+    for item in items:
+        if ':=' not in item:
+            raise ConfigError(f'remap {item!r} is invalid: expected FROM:=TO')
+        a, b = (s.strip() for s in item.split(':=', 1))
+        if not a.startswith('/') or not b.startswith('/'):
+            raise ConfigError(f'remap {item!r} is invalid: topic names must start with /')
+        out[a] = b
+    return out
+
+
+@dataclass
+class ReplayStats:
+    """What a replay did: messages per published topic, loops, and schedule lateness."""
+
+    published: dict = field(default_factory=dict)
+    loops: int = 0
+    lateness_ns: list = field(default_factory=list)
+    clock_ticks: int = 0
+    wall_s: float = 0.0
+    first_publish: float = math.nan   # time.monotonic() of the first / last publication
+    last_publish: float = math.nan
+
+    @property
+    def span_s(self) -> float:
+        """Wall time from the first to the last publication, s."""
+        return self.last_publish - self.first_publish
+
+    def lateness_summary(self) -> dict:
+        """Median, p99 and max of (actual - due) publish time, in ms."""
+        if not self.lateness_ns:
+            return {'median_ms': math.nan, 'p99_ms': math.nan, 'max_ms': math.nan}
+        a = np.asarray(self.lateness_ns) * 1e-6
+        return {'median_ms': float(np.median(a)), 'p99_ms': float(np.percentile(a, 99)),
+                'max_ms': float(a.max())}
+
+
+class Replayer:
+    """Publish a recording's messages on schedule; run it in a thread of its own.
+
+    Parameters
+    ----------
+    path : str
+        A ``.mcap`` file or a rosbag2 bag directory.
+    options : ReplayOptions
+    publish : callable
+        ``publish(topic, type_name, cdr_bytes)``; ``topic`` is already remapped.
+    clock : callable, optional
+        ``clock(t_ns)`` with the current recording time (for ``/clock``).
+    """
+
+    def __init__(self, path: str, options: ReplayOptions,
+                 publish: Callable[[str, str, bytes], None],
+                 clock: Optional[Callable[[int], None]] = None):
+        self.path = path
+        self.options = options
+        self._publish = publish
+        self._clock = clock
+        self.files = resolve_recording(path)
+        infos = [summary(f) for f in self.files]
+        starts = [i['start_ns'] for i in infos if i['start_ns'] is not None]
+        ends = [i['end_ns'] for i in infos if i['end_ns'] is not None]
+        if not starts or not ends:  # empty, or so damaged that no message is readable
+            raise RecordingError(f'{path}: no readable message to replay')
+        self.start_ns, self.end_ns = min(starts), max(ends)
+        self.channels: dict[str, tuple[str, str]] = {}
+        for info in infos:
+            for topic, t in info['topics'].items():
+                if self._wanted(topic):
+                    self.channels[self.out_name(topic)] = (
+                        t['type'], t.get('offered_qos_profiles') or '')
+        o = options
+        self.window_start = self.start_ns + int(round(o.start_offset * 1e9))
+        self.window_end = (self.end_ns + 1 if o.duration is None
+                           else self.window_start + int(round(o.duration * 1e9)))
+        if self.window_start > self.end_ns:
+            raise ConfigError(f'start_offset = {o.start_offset:g} s is past the end of the '
+                              f'recording ({(self.end_ns - self.start_ns) * 1e-9:.3f} s long)')
+        self.stats = ReplayStats()
+        self._cv = threading.Condition()
+        self._paused = False
+        self._stop = False
+        self._pause_began: Optional[float] = None
+        self._wall0 = 0.0
+        self._t0 = self.window_start
+        self.position_ns = self.window_start
+
+    # -- control (thread-safe) -------------------------------------------------------------
+    def _wanted(self, topic: str) -> bool:
+        o = self.options
+        return (o.topics is None or topic in o.topics) and topic not in o.exclude
+
+    def out_name(self, topic: str) -> str:
+        return self.options.remap.get(topic, topic)
+
+    @property
+    def paused(self) -> bool:
+        return self._paused
+
+    def pause(self) -> None:
+        with self._cv:
+            if not self._paused:
+                self._paused = True
+                self._pause_began = time.monotonic()
+            self._cv.notify_all()
+
+    def resume(self) -> None:
+        with self._cv:
+            if self._paused:
+                self._wall0 += time.monotonic() - (self._pause_began or time.monotonic())
+                self._paused = False
+            self._cv.notify_all()
+
+    def stop(self) -> None:
+        with self._cv:
+            self._stop = True
+            self._cv.notify_all()
+
+    @property
+    def progress(self) -> float:
+        """Fraction of the window replayed (in the current loop)."""
+        span = max(1, min(self.window_end, self.end_ns + 1) - self.window_start)
+        return min(1.0, max(0.0, (self.position_ns - self.window_start) / span))
+
+    # -- the schedule -----------------------------------------------------------------------
+    def _wall_due(self, t_ns: int) -> float:
+        return self._wall0 + (t_ns - self._t0) * 1e-9 / self.options.rate
+
+    def _recording_time(self, wall: float) -> int:
+        return self._t0 + int((wall - self._wall0) * self.options.rate * 1e9)
+
+    def _wait_until(self, due: float) -> bool:
+        """Sleep until wall time ``due`` (ticking the clock, honouring pause); False = stop."""
+        period = self.options.clock_period
+        while True:
+            with self._cv:
+                while self._paused and not self._stop:
+                    self._cv.wait(0.1)
+                if self._stop:
+                    return False
+                due_now = due  # pauses moved _wall0; callers recompute due per message
+            now = time.monotonic()
+            if self._clock is not None and now >= self._next_tick:
+                self._clock(self._recording_time(now))
+                self.stats.clock_ticks += 1
+                self._next_tick = now + period
+            if now >= due_now:
+                return True
+            target = min(due_now, self._next_tick) if self._clock is not None else due_now
+            with self._cv:
+                self._cv.wait(max(0.0, target - time.monotonic()))
+
+    def _messages(self):
+        """The window's messages, read ahead in a thread so chunk decompression (~30 ms
+        per 1 MiB chunk) never delays a due message."""
+        q: queue.Queue = queue.Queue(maxsize=50_000)
+        done = object()
+        failure: list[BaseException] = []
+
+        def reader() -> None:
+            try:
+                for item in self._read():
+                    while not self._stop:
+                        try:
+                            q.put(item, timeout=0.1)
+                            break
+                        except queue.Full:
+                            continue
+                    if self._stop:
+                        return
+            except BaseException as exc:  # re-raised in the replay thread
+                failure.append(exc)
+            finally:
+                q.put(done)
+
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter('always')
+            th = threading.Thread(target=reader, name='replay-reader', daemon=True)
+            th.start()
+            while True:
+                item = q.get()
+                if item is done:
+                    break
+                yield item
+            th.join()
+        for w in caught:  # warnings raised in the reader thread reach the caller here
+            warnings.warn(w.message, stacklevel=2)
+        if failure:
+            raise failure[0]
+
+    def _read(self):
+        """Messages in schedule order. By log time: as the index returns them. By stamp:
+        through a heap that holds ``REORDER_NS`` of recording time, so stamps that lag
+        their log time by less than that come out in stamp order."""
+        topics = [t for t in self._all_topics() if self._wanted(t)]
+        stamp = self.options.timing == 'stamp'
+        heap: list = []
+        seq = 0
+        for topic, type_name, log_ns, _pub, data, _meta in iter_raw(
+                self.path, topics, self.window_start, self.window_end):
+            if not stamp:
+                yield topic, type_name, log_ns, data
+                continue
+            t = header_stamp_ns(data) if _has_header(type_name) else None
+            heapq.heappush(heap, (log_ns if t is None else t, seq, topic, type_name, data))
+            seq += 1
+            while heap and heap[0][0] <= log_ns - REORDER_NS:
+                t0, _, tp, ty, d = heapq.heappop(heap)
+                yield tp, ty, t0, d
+        while heap:
+            t0, _, tp, ty, d = heapq.heappop(heap)
+            yield tp, ty, t0, d
+
+    def _all_topics(self) -> list[str]:
+        inv = {v: k for k, v in self.options.remap.items()}
+        return [inv.get(t, t) for t in self.channels]
+
+    def run(self) -> ReplayStats:
+        """Replay (blocking) until the end (or forever with ``loop``) or :meth:`stop`.
+
+        The schedule starts when the first message has been read (so the first chunk's
+        decompression does not make the opening messages late); each loop restarts it.
+        """
+        began = time.monotonic()
+        self._t0 = self.window_start
+        try:
+            while not self._stop:
+                messages = self._messages()
+                first = next(messages, None)
+                if first is None:
+                    return self.stats
+                self._wall0 = time.monotonic() - (first[2] - self._t0) * 1e-9 / self.options.rate
+                self._next_tick = time.monotonic()
+                for topic, type_name, t, data in itertools.chain([first], messages):
+                    if not self._wait_until(self._wall_due(t)):
+                        messages.close()
+                        return self.stats
+                    due = self._wall_due(t)
+                    name = self.out_name(topic)
+                    self._publish(name, type_name, data)
+                    now = time.monotonic()
+                    if self.stats.first_publish != self.stats.first_publish:
+                        self.stats.first_publish = now
+                    self.stats.last_publish = now
+                    self.stats.lateness_ns.append(int((now - due) * 1e9))
+                    self.stats.published[name] = self.stats.published.get(name, 0) + 1
+                    self.position_ns = t
+                self.stats.loops += 1
+                if not self.options.loop:
+                    return self.stats
+            return self.stats
+        finally:
+            self.stats.wall_s = time.monotonic() - began
+
+
+_HEADER_TYPES = {'sensor_msgs/msg/Imu', 'sensor_msgs/msg/JointState',
+                 'geometry_msgs/msg/WrenchStamped', 'geometry_msgs/msg/Vector3Stamped',
+                 'geometry_msgs/msg/PointStamped', 'geometry_msgs/msg/PoseStamped',
+                 'diagnostic_msgs/msg/DiagnosticArray'}
+
+
+def _has_header(type_name: str) -> bool:
+    """Types whose first field is std_msgs/Header (stamp readable without decoding)."""
+    return type_name in _HEADER_TYPES

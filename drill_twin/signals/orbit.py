@@ -1,0 +1,206 @@
+"""Whirl-orbit metrics of the rotor centre (x, y) in the stationary stator frame.
+
+Conventions (DESIGN.md sections 2 and 4): x, y in m, origin at the stator (borehole)
+centre, z up. *Forward* whirl is counter-clockwise seen from +z -- a positive angular
+rate of the rotor centre about +z, the same sense as positive drive rotation --
+*backward* whirl is clockwise. The paper's descriptors map onto the metrics as follows:
+"lower radial spread closer to the centre of the stator" is ``radial_spread_m`` and
+``mean_radius_m`` (both measured from the stator centre, where the contact condition
+``r > delta`` lives); a "thin annulus" is a small ``radial_spread_m`` relative to
+``mean_radius_m``; a circular orbit has ``aspect_ratio`` near 1.
+"""
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+from drill_twin.signals.dsp import _check_fs, _check_signal
+from drill_twin.errors import AnalysisError
+
+__all__ = ['orbit_metrics', 'MIN_CONSISTENCY', 'STATIONARY_TOL_M']
+
+#: Orbits that never leave the orbit centre by more than this (m) are stationary:
+#: ``whirl_direction == 'none'``.
+STATIONARY_TOL_M = 1e-9
+#: Whirl needs ``|sum(dtheta)| / sum(|dtheta|)`` at least this large; noise about a
+#: fixed point gives a random walk of the angle with a value near 0, a clean orbit 1.
+MIN_CONSISTENCY = 0.5
+
+
+def orbit_metrics(x: ArrayLike, y: ArrayLike, *, fs: float | None = None,
+                  t: ArrayLike | None = None,
+                  stationary_tol_m: float = STATIONARY_TOL_M) -> dict[str, Any]:
+    """Size, shape, centre and whirl of a rotor-centre orbit.
+
+    Parameters
+    ----------
+    x, y : array_like, shape (n,)
+        Rotor-centre position in m, stationary frame, n >= 3.
+    fs : float, optional
+        Sampling rate in Hz (uniform sampling).
+    t : array_like, shape (n,), optional
+        Sample times in s, strictly increasing (for integer-nanosecond stamps pass
+        ``(t_ns - t_ns[0]) * 1e-9``). Give ``fs`` or ``t``; with neither,
+        ``whirl_frequency_hz`` is NaN.
+    stationary_tol_m : float, optional
+        Orbit size (m) below which the rotor counts as stationary.
+
+    Returns
+    -------
+    dict
+        ``centre_x_m``, ``centre_y_m``
+            Orbit centre, m: the mean position over the longest leading span of whole
+            turns (the whole record if there is less than one turn or no consistent
+            whirl), so an orbit cut mid-turn is not biased towards the extra part.
+        ``mean_radius_m``, ``radial_spread_m``, ``radius_p5_m``, ``radius_p95_m``,
+        ``max_radius_m``
+            Statistics of ``r = hypot(x, y)``, the distance from the *stator* centre:
+            mean, standard deviation, 5th and 95th percentiles, maximum; m.
+        ``orbit_radius_m``
+            Mean distance from the *orbit* centre, m (the radius of an off-centre
+            circle).
+        ``semi_major_m``, ``semi_minor_m``, ``major_axis_angle_rad``
+            From the eigen-decomposition of the covariance of (x, y) about the orbit
+            centre over the same span: ``sqrt(2 * eigenvalue)``, exact for an ellipse;
+            angle of the major axis from +x in (-pi/2, pi/2].
+        ``aspect_ratio``
+            ``semi_minor_m / semi_major_m`` in [0, 1]; 1 for a circle, 0 for a line;
+            NaN when stationary.
+        ``whirl_direction``
+            ``'forward'`` (counter-clockwise, positive rate about +z), ``'backward'`` or
+            ``'none'`` (stationary, or no consistent sense of rotation).
+        ``whirl_frequency_hz``
+            Signed mean whirl rate about the orbit centre, Hz: the mean rate of the
+            unwrapped polar angle, taken as whole turns completed divided by the
+            (interpolated) time they took -- exact for any periodic orbit -- or, with
+            less than one turn, net angle / duration / 2 pi. Positive forward,
+            negative backward, 0.0 for ``'none'``, NaN without a time base.
+            Unwrapping needs an orbit that encloses its centre and less than half a
+            revolution per sample.
+        ``whirl_consistency``
+            ``|sum(dtheta)| / sum(|dtheta|)`` in [0, 1].
+        ``n_samples``, ``duration_s``
+            Record size; duration NaN without a time base.
+
+    Raises
+    ------
+    AnalysisError
+        On empty, non-finite or mismatched inputs, or a bad time base.
+    """
+    xa = _check_signal(x, 'x', min_samples=3, max_ndim=1)
+    ya = _check_signal(y, 'y', min_samples=3, max_ndim=1)
+    n = xa.size
+    if ya.size != n:
+        raise AnalysisError(f'x and y must have the same length, got {n} and {ya.size}')
+    if fs is not None and t is not None:
+        raise AnalysisError('give either fs or t, not both')
+    duration = math.nan
+    tt = None
+    if fs is not None:
+        tt = np.arange(n) / _check_fs(fs)
+        duration = float(tt[-1])
+    elif t is not None:
+        ta = _check_signal(t, 't', min_samples=3, max_ndim=1)
+        if ta.size != n:
+            raise AnalysisError(f't must have the same length as x ({n}), got {ta.size}')
+        if np.any(np.diff(ta) <= 0):
+            raise AnalysisError('t must be strictly increasing (s)')
+        tt = ta
+        duration = float(ta[-1] - ta[0])
+
+    r = np.hypot(xa, ya)
+    # Centre = mean position. Over a record that is not a whole number of turns the
+    # mean is biased by up to ~R / (pi * turns), and so are the shape and the angle
+    # measured about it; so, once the whirl is established, centre and shape are
+    # re-estimated over the longest leading span of whole turns (twice: the span
+    # depends on the centre).
+    cx, cy = float(xa.mean()), float(ya.mean())
+    theta = _polar_angle(xa, ya, cx, cy)
+    consistency = _consistency(theta)
+    span = slice(None)
+    n_turns, k_turns = _whole_turns(theta)
+    if consistency >= MIN_CONSISTENCY and n_turns >= 1:
+        for _ in range(2):
+            span = slice(0, max(int(round(k_turns)), 3))
+            cx, cy = float(xa[span].mean()), float(ya[span].mean())
+            theta = _polar_angle(xa, ya, cx, cy)
+            n_turns, k_turns = _whole_turns(theta)
+            if n_turns < 1:
+                break
+        consistency = _consistency(theta)
+    dx, dy = xa - cx, ya - cy
+    cov = np.cov(np.vstack([dx[span], dy[span]]), bias=True)
+    evals, evecs = np.linalg.eigh(cov)                 # ascending
+    evals = np.clip(evals, 0.0, None)
+    semi_minor, semi_major = (math.sqrt(2.0 * v) for v in evals)
+    angle = math.atan2(evecs[1, 1], evecs[0, 1])
+    if angle <= -math.pi / 2:
+        angle += math.pi
+    elif angle > math.pi / 2:
+        angle -= math.pi
+    stationary = float(np.max(np.hypot(dx, dy))) <= stationary_tol_m
+    aspect = math.nan if stationary else semi_minor / semi_major
+
+    swept = float(theta[-1] - theta[0])
+    if stationary or consistency < MIN_CONSISTENCY:
+        direction, freq = 'none', 0.0
+    else:
+        direction = 'forward' if swept > 0 else 'backward'
+        if tt is None:
+            freq = math.nan
+        elif n_turns >= 1:
+            # Whole turns over the (interpolated) time they took: exact for any
+            # periodic orbit, however eccentric.
+            t_end = float(np.interp(k_turns, np.arange(n), tt))
+            freq = math.copysign(n_turns, swept) / (t_end - tt[0])
+        else:
+            freq = swept / (2.0 * math.pi * duration)
+    if tt is None:
+        freq = math.nan
+
+    return {
+        'centre_x_m': cx,
+        'centre_y_m': cy,
+        'mean_radius_m': float(r.mean()),
+        'radial_spread_m': float(r.std()),
+        'radius_p5_m': float(np.percentile(r, 5)),
+        'radius_p95_m': float(np.percentile(r, 95)),
+        'max_radius_m': float(r.max()),
+        'orbit_radius_m': float(np.hypot(dx, dy).mean()),
+        'semi_major_m': semi_major,
+        'semi_minor_m': semi_minor,
+        'major_axis_angle_rad': angle,
+        'aspect_ratio': aspect,
+        'whirl_direction': direction,
+        'whirl_frequency_hz': freq,
+        'whirl_consistency': consistency,
+        'n_samples': n,
+        'duration_s': duration,
+    }
+
+
+def _polar_angle(x: np.ndarray, y: np.ndarray, cx: float, cy: float) -> np.ndarray:
+    """Unwrapped polar angle of (x, y) about (cx, cy), rad."""
+    return np.unwrap(np.arctan2(y - cy, x - cx))
+
+
+def _consistency(theta: np.ndarray) -> float:
+    """``|sum(dtheta)| / sum(|dtheta|)``: 1 for a steady whirl, ~0 for noise."""
+    d = np.diff(theta)
+    travel = float(np.abs(d).sum())
+    return abs(float(d.sum())) / travel if travel > 0 else 0.0
+
+
+def _whole_turns(theta: np.ndarray) -> tuple[int, float]:
+    """Whole turns completed and the fractional sample index where the last one ends."""
+    swept = (theta - theta[0]) * (1.0 if theta[-1] >= theta[0] else -1.0)
+    n_turns = int(swept[-1] // (2.0 * math.pi))
+    if n_turns < 1:
+        return 0, math.nan
+    target = 2.0 * math.pi * n_turns
+    k = int(np.argmax(swept >= target))               # >= 1 since swept[0] == 0
+    frac = (target - swept[k - 1]) / (swept[k] - swept[k - 1])
+    return n_turns, k - 1 + frac

@@ -1,0 +1,197 @@
+"""Offline simulation of the virtual rig, written as contract messages (no ROS needed).
+
+:func:`run_simulation` advances the model in blocks and hands every message to a sink
+(``sink.write(topic, msg_dict, log_time_ns, publish_time_ns)``), normally an
+:class:`~drill_twin.recording.mcap_io.McapRecorder`. Message dicts follow the ROS 2 field
+names of the standard types, so the recorder CDR-encodes them exactly as a live node's
+messages would be.
+
+Topics and rates: the DAQ topics (``/rig/accel``, ``/rig/torque``, ``/rig/truth``) and the
+model forces (``/twin/mud_force``, ``/twin/contact_force``) at the DAQ rate;
+``/drive/state`` at ``drive_rate``; ``/drive/command`` whenever the profile commands a
+new speed (each step; every 0.1 s during a ramp).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Callable, Protocol
+
+import numpy as np
+
+from drill_twin.config import Config
+from drill_twin.errors import ConfigError
+from drill_twin.contract import (DRIVE_JOINT, ROTOR_JOINTS, STATOR_FRAME, TOPICS, UNUSED_COVARIANCE,
+                       accel_covariance, split_ns)
+from drill_twin.model.rotor import Model, Outputs
+from drill_twin.model.profile import SpeedProfile
+from drill_twin.model.sensors import Accelerometer, StrainGauge
+
+SIM_TOPICS = ('/drive/command', '/drive/state', '/rig/accel', '/rig/torque', '/rig/truth',
+              '/twin/mud_force', '/twin/contact_force')
+SHAFT_FRAME = 'shaft'
+
+
+class Sink(Protocol):
+    def add_channel(self, topic: str, type_name: str, qos: Any = None) -> int: ...
+
+    def write(self, topic: str, msg: Any, log_time_ns: int, publish_time_ns: int) -> None: ...
+
+
+@dataclass
+class SimulationResult:
+    """What a run produced: message counts per topic and the model's final state."""
+
+    counts: dict[str, int]
+    duration_s: float
+    final_state: np.ndarray
+    samples: int
+    radius_m: np.ndarray        # rotor-centre radius at every sample, m
+    in_contact: np.ndarray      # stator contact flag at every sample
+
+    def describe(self, clearance: float) -> str:
+        """One line on the rotor over the second half of the run."""
+        half = slice(len(self.radius_m) // 2, None)
+        r = self.radius_m[half]
+        if r.size == 0:
+            return 'rotor: no samples'
+        return (f'rotor (second half): mean radius {r.mean() * 1e3:.2f} mm, '
+                f'max {r.max() * 1e3:.2f} mm (clearance {clearance * 1e3:.1f} mm), '
+                f'in contact {100 * self.in_contact[half].mean():.0f} % of the time')
+
+
+def _header(t_ns: int, frame: str) -> dict:
+    sec, nsec = split_ns(t_ns)
+    return {'stamp': {'sec': sec, 'nanosec': nsec}, 'frame_id': frame}
+
+
+def _wrench(t_ns: int, frame: str, fx: float, fy: float, tz: float = 0.0) -> dict:
+    return {'header': _header(t_ns, frame),
+            'wrench': {'force': {'x': fx, 'y': fy, 'z': 0.0},
+                       'torque': {'x': 0.0, 'y': 0.0, 'z': tz}}}
+
+
+def rotor_joint_state(t_ns: int, x: float, y: float, twist: float, xd: float, yd: float,
+                      twist_rate: float, fx: float, fy: float, torque: float) -> dict:
+    """/rig/truth or /twin/state: positions, velocities and effort (contact force, torque)."""
+    return {'header': _header(t_ns, STATOR_FRAME), 'name': list(ROTOR_JOINTS),
+            'position': [x, y, twist], 'velocity': [xd, yd, twist_rate],
+            'effort': [fx, fy, torque]}
+
+
+def imu(t_ns: int, frame: str, ax: float, ay: float, variance: float) -> dict:
+    """Two-axis accelerometer reading as sensor_msgs/Imu."""
+    return {'header': _header(t_ns, frame),
+            'orientation': {'x': 0.0, 'y': 0.0, 'z': 0.0, 'w': 1.0},
+            'orientation_covariance': list(UNUSED_COVARIANCE),
+            'angular_velocity': {'x': 0.0, 'y': 0.0, 'z': 0.0},
+            'angular_velocity_covariance': list(UNUSED_COVARIANCE),
+            'linear_acceleration': {'x': ax, 'y': ay, 'z': 0.0},
+            'linear_acceleration_covariance': list(accel_covariance(variance))}
+
+
+def check_profile(cfg: Config, profile: SpeedProfile) -> None:
+    """Refuse a profile the servo would refuse (|speed| above ``drive.max_speed``)."""
+    if profile.max_abs > cfg.drive.max_speed:
+        raise ConfigError(f'speed profile reaches {profile.max_abs:g} rad/s, above '
+                          f'drive.max_speed = {cfg.drive.max_speed:g} rad/s')
+
+
+def run_simulation(cfg: Config, duration: float, sink: Sink, *,
+                   profile: SpeedProfile | None = None, start_ns: int = 0,
+                   drive_rate: float = 100.0, block_s: float = 1.0,
+                   start_at_speed: bool = False, qos: Any = None,
+                   progress: Callable[[float], None] | None = None) -> SimulationResult:
+    """Simulate ``duration`` s and write every contract topic to ``sink``.
+
+    Parameters
+    ----------
+    cfg : Config
+        Model and sensor parameters (``sensors.rate`` is the DAQ rate, Hz;
+        ``sensors.seed`` seeds the sensor noise).
+    duration : float
+        Model time to simulate, in s.
+    profile : SpeedProfile, optional
+        Commanded drive speed; default constant ``cfg.drive.speed``.
+    start_ns : int
+        Time stamp of t = 0, in ns since the epoch (fixed by default: same seed, same file).
+    drive_rate : float
+        /drive/state rate, in Hz (the DAQ rate must be a multiple of it).
+    start_at_speed : bool
+        Start with drive and rotor already spinning at the first command (no run-up).
+    progress : callable, optional
+        Called with the model seconds done after every block.
+    """
+    profile = profile or SpeedProfile.constant(cfg.drive.speed)
+    check_profile(cfg, profile)
+    fs = cfg.sensors.rate
+    n_total = int(round(duration * fs))
+    drive_every = fs / drive_rate
+    if drive_every < 1 or abs(drive_every - round(drive_every)) > 1e-9:
+        raise ConfigError(f'drive rate {drive_rate:g} Hz must divide the DAQ rate '
+                          f'sensors.rate = {fs:g} Hz')
+    drive_every = int(round(drive_every))
+    omega0 = float(profile.at(0.0)) if start_at_speed else 0.0
+    model = Model(cfg, sample_rate=fs, omega0=omega0)
+    accel, gauge = Accelerometer(cfg.sensors), StrainGauge(cfg.sensors)
+    frame = cfg.sensors.accel_frame
+    for topic in SIM_TOPICS:
+        sink.add_channel(topic, TOPICS[topic], qos)
+    counts = {t: 0 for t in SIM_TOPICS}
+
+    def put(topic: str, msg: dict, t_ns: int) -> None:
+        sink.write(topic, msg, t_ns, t_ns)
+        counts[topic] += 1
+
+    cmd_times = list(profile.command_times(duration))
+    block = max(1, int(round(block_s * fs)))
+    done = 0
+    radius = np.empty(n_total)
+    contact = np.empty(n_total, dtype=bool)
+    while done < n_total:
+        n = min(block, n_total - done)
+        t_s = (done + 1 + np.arange(n)) / fs
+        cmd = profile.at(t_s - 1.0 / fs)  # the command in force during each sample
+        out = model.advance(n, cmd)
+        a = accel.sample(out)
+        tq = gauge.sample(out)
+        t_ns = start_ns + out.t_ns
+        block_end_s = (done + n) / fs
+        while cmd_times and cmd_times[0] < block_end_s:
+            tc = cmd_times.pop(0)
+            put('/drive/command', {'data': float(profile.at(tc))},
+                start_ns + int(round(tc * 1e9)))
+        _emit_block(put, out, a, tq, t_ns, frame, accel.variance, done, drive_every)
+        radius[done:done + n] = np.hypot(out.x, out.y)
+        contact[done:done + n] = out.normal_force > 0
+        done += n
+        if progress:
+            progress(done / fs)
+    return SimulationResult(counts, n_total / fs, model.state.copy(), n_total, radius, contact)
+
+
+def _emit_block(put, out: Outputs, a: np.ndarray, tq: np.ndarray, t_ns: np.ndarray,
+                frame: str, variance: float, offset: int, drive_every: int) -> None:
+    cols = [out.x, out.y, out.twist, out.xdot, out.ydot, out.twist_rate, out.contact_fx,
+            out.contact_fy, out.shaft_torque, out.mud_fx, out.mud_fy, out.contact_torque,
+            out.phi, out.omega_d]
+    rows = np.column_stack(cols + [a[:, 0], a[:, 1], tq]).tolist()
+    for i, (x, y, th, xd, yd, thd, cfx, cfy, shaft, mfx, mfy, ctq, phi, wd, ax, ay, g) in \
+            enumerate(rows):
+        ts = int(t_ns[i])
+        if (offset + i + 1) % drive_every == 0:
+            put('/drive/state', {'header': _header(ts, ''), 'name': [DRIVE_JOINT],
+                                 'position': [phi], 'velocity': [wd], 'effort': [shaft]}, ts)
+        put('/rig/accel', imu(ts, frame, ax, ay, variance), ts)
+        put('/rig/torque', _wrench(ts, SHAFT_FRAME, 0.0, 0.0, g), ts)
+        put('/rig/truth', rotor_joint_state(ts, x, y, th, xd, yd, thd, cfx, cfy, shaft), ts)
+        put('/twin/mud_force', _wrench(ts, STATOR_FRAME, mfx, mfy), ts)
+        put('/twin/contact_force', _wrench(ts, STATOR_FRAME, cfx, cfy, ctq), ts)
+
+
+def default_start_ns() -> int:
+    """Fixed start stamp for reproducible files: 2018-12-28T00:00:00Z (the paper's date)."""
+    return 1545955200 * 1_000_000_000
+
+
+__all__ = ['run_simulation', 'SimulationResult', 'SIM_TOPICS', 'default_start_ns', 'imu',
+           'rotor_joint_state']
