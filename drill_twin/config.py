@@ -22,16 +22,26 @@ from drill_twin.errors import ConfigError
 INF = math.inf
 
 
-def _p(default: Any, unit: str, lo: float = -INF, hi: float = INF, *, desc: str,
-       source: str, lo_open: bool = False, hi_open: bool = False,
-       choices: tuple | None = None) -> Any:
-    """Declare a parameter field with its metadata."""
-    return field(default=default, metadata=dict(
-        unit=unit, lo=lo, hi=hi, lo_open=lo_open, hi_open=hi_open, desc=desc,
-        source=source, choices=choices))
+def param_metadata(unit: str, lo: float = -INF, hi: float = INF, *, desc: str,
+                   source: str = '', lo_open: bool = False, hi_open: bool = False,
+                   choices: tuple | None = None, read_only: bool = False) -> dict:
+    """The metadata of one parameter: unit, allowed range or choices, description, source.
+
+    Every parameter of the package (config keys, node-only parameters, analysis
+    settings) is described by this one dict, which :func:`check_value` validates
+    against and the nodes turn into a ``ParameterDescriptor``.
+    """
+    return dict(unit=unit, lo=lo, hi=hi, lo_open=lo_open, hi_open=hi_open, desc=desc,
+                source=source, choices=choices, read_only=read_only)
 
 
-def _range_text(md: Mapping[str, Any]) -> str:
+def param_field(default: Any, unit: str, lo: float = -INF, hi: float = INF, **kw: Any) -> Any:
+    """A dataclass field with its :func:`param_metadata`."""
+    return field(default=default, metadata=param_metadata(unit, lo, hi, **kw))
+
+
+def range_text(md: Mapping[str, Any]) -> str:
+    """Human-readable allowed range of a parameter's metadata, e.g. ``'[0, 1]'``."""
     if md.get('choices'):
         return 'one of ' + ', '.join(repr(c) for c in md['choices'])
     lo, hi = md['lo'], md['hi']
@@ -40,7 +50,7 @@ def _range_text(md: Mapping[str, Any]) -> str:
     return f'{left}{lo:g}, {hi:g}{right}'
 
 
-def _check_value(key: str, value: Any, md: Mapping[str, Any], default: Any) -> Any:
+def check_value(key: str, value: Any, md: Mapping[str, Any], default: Any) -> Any:
     """Coerce ``value`` to the type of ``default`` and check it against the metadata."""
     unit = md['unit']
     if isinstance(default, bool):
@@ -52,7 +62,7 @@ def _check_value(key: str, value: Any, md: Mapping[str, Any], default: Any) -> A
     if isinstance(default, str):
         if not isinstance(value, str) or value not in md['choices']:
             raise ConfigError(
-                f'{key} = {value!r} is invalid: allowed values are {_range_text(md)}')
+                f'{key} = {value!r} is invalid: allowed values are {range_text(md)}')
         return value
     if isinstance(default, int):
         if isinstance(value, bool) or not isinstance(value, (int, float, str)):
@@ -74,14 +84,14 @@ def _check_value(key: str, value: Any, md: Mapping[str, Any], default: Any) -> A
                 f'{key} = {value!r} is invalid: expected a number in {unit}') from None
         if not math.isfinite(number):
             raise ConfigError(f'{key} = {value!r} is invalid: must be finite, '
-                              f'allowed range {_range_text(md)} {unit}')
+                              f'allowed range {range_text(md)} {unit}')
     lo, hi = md['lo'], md['hi']
     bad_lo = number <= lo if md['lo_open'] else number < lo
     bad_hi = number >= hi if md['hi_open'] else number > hi
     if bad_lo or bad_hi:
         shown_unit = '' if unit == '-' else f' {unit}'
         raise ConfigError(f'{key} = {value!r} is out of range: allowed range '
-                          f'{_range_text(md)}{shown_unit}')
+                          f'{range_text(md)}{shown_unit}')
     return number
 
 
@@ -93,7 +103,7 @@ class _Section:
     def __post_init__(self) -> None:
         for f in fields(self):  # type: ignore[arg-type]
             key = f'{self._name}.{f.name}'
-            value = _check_value(key, getattr(self, f.name), f.metadata, f.default)
+            value = check_value(key, getattr(self, f.name), f.metadata, f.default)
             object.__setattr__(self, f.name, value)
 
 
@@ -102,11 +112,11 @@ class Rotor(_Section):
     """The disk (bottom-hole assembly)."""
 
     _name = 'rotor'
-    diameter: float = _p(0.16, 'm', 0.0, lo_open=True, desc='rotor (disk) diameter D_r',
+    diameter: float = param_field(0.16, 'm', 0.0, lo_open=True, desc='rotor (disk) diameter D_r',
                          source='paper Table I')
-    mass: float = _p(0.9, 'kg', 0.0, lo_open=True, desc='rotor mass m_r',
+    mass: float = param_field(0.9, 'kg', 0.0, lo_open=True, desc='rotor mass m_r',
                      source='paper Table I')
-    inertia: float = _p(2.88e-3, 'kg*m^2', 0.0, lo_open=True,
+    inertia: float = param_field(2.88e-3, 'kg*m^2', 0.0, lo_open=True,
                         desc='rotor polar moment of inertia J',
                         source='gap: 1/2 m_r R^2 of a solid disk (0.5*0.9*0.08^2)')
 
@@ -116,8 +126,8 @@ class Unbalance(_Section):
     """Unbalance mass on the disk."""
 
     _name = 'unbalance'
-    mass: float = _p(0.068, 'kg', 0.0, desc='unbalance mass m', source='paper Table I')
-    radius: float = _p(0.05, 'm', 0.0, desc='unbalance radius e (must be < rotor radius)',
+    mass: float = param_field(0.068, 'kg', 0.0, desc='unbalance mass m', source='paper Table I')
+    radius: float = param_field(0.05, 'm', 0.0, desc='unbalance radius e (must be < rotor radius)',
                        source='gap: a bolt-on mass near the disk rim; see README')
 
 
@@ -126,7 +136,7 @@ class Stator(_Section):
     """The rigid borehole cylinder."""
 
     _name = 'stator'
-    diameter: float = _p(0.19, 'm', 0.0, lo_open=True, desc='stator (borehole) diameter D_s',
+    diameter: float = param_field(0.19, 'm', 0.0, lo_open=True, desc='stator (borehole) diameter D_s',
                          source='paper Table I')
 
 
@@ -135,16 +145,16 @@ class Shaft(_Section):
     """The slender drill string between top drive and disk."""
 
     _name = 'shaft'
-    lateral_stiffness: float = _p(9.0, 'N/m', 0.0, lo_open=True,
+    lateral_stiffness: float = param_field(9.0, 'N/m', 0.0, lo_open=True,
                                   desc='lateral stiffness k_l at the disk',
                                   source='gap: 3EI/L^3 of a 2 m, 9.2 mm aluminium cantilever; '
                                   'puts the mud-whirl threshold at 78 rpm (README)')
-    lateral_damping: float = _p(0.1, 'N*s/m', 0.0, desc='lateral viscous damping c_l',
+    lateral_damping: float = param_field(0.1, 'N*s/m', 0.0, desc='lateral viscous damping c_l',
                                 source='gap: 1.7 % of critical for the dry rotor (shaft, '
                                 'chuck and joints)')
-    torsional_stiffness: float = _p(1.0, 'N*m/rad', 0.0, lo_open=True,
+    torsional_stiffness: float = param_field(1.0, 'N*m/rad', 0.0, lo_open=True,
                                     desc='torsional stiffness K', source='paper Table I')
-    torsional_damping: float = _p(1.83e-4, 'N*m*s/rad', 0.0, desc='torsional damping C',
+    torsional_damping: float = param_field(1.83e-4, 'N*m*s/rad', 0.0, desc='torsional damping C',
                                   source='paper Table I')
 
 
@@ -153,13 +163,13 @@ class Contact(_Section):
     """Rotor-stator contact (penalty normal force + regularised Coulomb friction)."""
 
     _name = 'contact'
-    stiffness: float = _p(1.0e6, 'N/m', 0.0, lo_open=True, desc='contact stiffness k_s',
+    stiffness: float = param_field(1.0e6, 'N/m', 0.0, lo_open=True, desc='contact stiffness k_s',
                           source='gap: literature value for metal-on-metal rotor rub')
-    damping: float = _p(100.0, 'N*s/m', 0.0, desc='contact damping c_s',
+    damping: float = param_field(100.0, 'N*s/m', 0.0, desc='contact damping c_s',
                         source='gap: ~3 % of critical for k_s on the rotor mass')
-    friction: float = _p(0.3, '-', 0.0, 2.0, desc='Coulomb friction coefficient mu',
+    friction: float = param_field(0.3, '-', 0.0, 2.0, desc='Coulomb friction coefficient mu',
                          source='gap: 0.25-0.4 for steel/aluminium in water-base mud')
-    slip_velocity: float = _p(0.05, 'm/s', 0.0, lo_open=True,
+    slip_velocity: float = param_field(0.05, 'm/s', 0.0, lo_open=True,
                               desc='friction regularisation: sgn(v) ~ tanh(v / slip_velocity)',
                               source='numerics: small against R*Omega = 0.42 m/s at 50 rpm; '
                               'bounds the friction stiffness (README, Numerics)')
@@ -170,22 +180,22 @@ class Mud(_Section):
     """Muszynska drill-mud (annular fluid) forces."""
 
     _name = 'mud'
-    enabled: bool = _p(True, 'bool', desc='mud in the annulus (false: dry annulus)',
+    enabled: bool = param_field(True, 'bool', desc='mud in the annulus (false: dry annulus)',
                        source='paper (with and without mud)')
-    added_mass: float = _p(1.2, 'kg', 0.0, desc='mud added (hydrodynamic) mass m_f',
+    added_mass: float = param_field(1.2, 'kg', 0.0, desc='mud added (hydrodynamic) mass m_f',
                            source='paper Table I')
-    damping: float = _p(0.1, 'N*s/m', 0.0, desc='mud damping D', source='paper Table I')
-    velocity_ratio: float = _p(0.5, '-', 0.0, 1.0, desc='mud circumferential velocity ratio',
+    damping: float = param_field(0.1, 'N*s/m', 0.0, desc='mud damping D', source='paper Table I')
+    velocity_ratio: float = param_field(0.5, '-', 0.0, 1.0, desc='mud circumferential velocity ratio',
                                source='paper text ("close to a half")')
-    stiffness: float = _p(0.0, 'N/m', 0.0, desc='mud radial stiffness k_f',
+    stiffness: float = param_field(0.0, 'N/m', 0.0, desc='mud radial stiffness k_f',
                           source='gap: zero (no hydrostatic centring in a thin film)')
-    damping_speed_coeff: float = _p(0.0, 'N*s^2/m', 0.0,
+    damping_speed_coeff: float = param_field(0.0, 'N*s^2/m', 0.0,
                                     desc='optional D growth with spin: D + coeff*|Omega|',
                                     source='paper text (D grows with Omega); off by default')
-    psi1: float = _p(0.0, 'N/m', 0.0,
+    psi1: float = param_field(0.0, 'N/m', 0.0,
                      desc='nonlinear stiffness Psi1 = psi1*(|z|/delta)^2, capped at |z|=delta',
                      source='paper eq. 10 (dropped "as a first approximation"); off')
-    psi2: float = _p(0.0, 'N*s/m', 0.0,
+    psi2: float = param_field(0.0, 'N*s/m', 0.0,
                      desc='nonlinear damping Psi2 = psi2*(|z|/delta)^2, capped at |z|=delta',
                      source='paper eq. 10 (dropped "as a first approximation"); off')
 
@@ -195,15 +205,15 @@ class Drive(_Section):
     """Velocity-controlled servo at the top of the string."""
 
     _name = 'drive'
-    speed: float = _p(5.236, 'rad/s', -100.0, 100.0, desc='commanded drive speed Omega_d',
+    speed: float = param_field(5.236, 'rad/s', -100.0, 100.0, desc='commanded drive speed Omega_d',
                       source='paper (50 rpm)')
-    max_speed: float = _p(31.416, 'rad/s', 0.0, 100.0, lo_open=True,
+    max_speed: float = param_field(31.416, 'rad/s', 0.0, 100.0, lo_open=True,
                           desc='servo speed limit (|command| is refused above it)',
                           source='choice: 300 rpm, 3x the paper\'s highest speed')
-    max_acceleration: float = _p(10.0, 'rad/s^2', 0.0, 1000.0, lo_open=True,
+    max_acceleration: float = param_field(10.0, 'rad/s^2', 0.0, 1000.0, lo_open=True,
                                  desc='servo ramp (acceleration) limit',
                                  source='choice: 0 to 100 rpm in about 1 s')
-    time_constant: float = _p(0.05, 's', 0.0, 10.0, lo_open=True,
+    time_constant: float = param_field(0.05, 's', 0.0, 10.0, lo_open=True,
                               desc='first-order speed-loop time constant tau',
                               source='choice: typical servo velocity loop')
 
@@ -213,8 +223,8 @@ class Initial(_Section):
     """Initial rotor state (small offset breaks the symmetry)."""
 
     _name = 'initial'
-    x: float = _p(1.0e-3, 'm', -1.0, 1.0, desc='initial rotor x', source='choice')
-    y: float = _p(0.0, 'm', -1.0, 1.0, desc='initial rotor y', source='choice')
+    x: float = param_field(1.0e-3, 'm', -1.0, 1.0, desc='initial rotor x', source='choice')
+    y: float = param_field(0.0, 'm', -1.0, 1.0, desc='initial rotor y', source='choice')
 
 
 @dataclass(frozen=True)
@@ -222,7 +232,7 @@ class Solver(_Section):
     """Fixed-step integrator."""
 
     _name = 'solver'
-    dt: float = _p(5.0e-4, 's', 0.0, 2.0e-3, lo_open=True,
+    dt: float = param_field(5.0e-4, 's', 0.0, 2.0e-3, lo_open=True,
                    desc='largest RK4 step (stability: |lambda|*dt < 2.8 for every mode)',
                    source='numerics: dry contact mode 1016 rad/s -> 0.51; see README')
 
@@ -232,22 +242,22 @@ class Sensors(_Section):
     """Virtual DAQ: accelerometer on the chuck and torque strain gauge."""
 
     _name = 'sensors'
-    rate: float = _p(1000.0, 'Hz', 1.0, 20000.0, desc='DAQ sample rate',
+    rate: float = param_field(1000.0, 'Hz', 1.0, 20000.0, desc='DAQ sample rate',
                      source='choice: lab DAQ default')
-    seed: int = _p(0, '-', 0, 2**63 - 1, desc='noise seed (same seed, same data)',
+    seed: int = param_field(0, '-', 0, 2**63 - 1, desc='noise seed (same seed, same data)',
                    source='choice')
-    accel_frame: str = _p('stator', '-', desc='accelerometer frame', source='DESIGN section 4',
+    accel_frame: str = param_field('stator', '-', desc='accelerometer frame', source='DESIGN section 4',
                           choices=('stator', 'chuck'))
-    accel_noise: float = _p(0.02, 'm/s^2', 0.0, desc='accelerometer white-noise std',
+    accel_noise: float = param_field(0.02, 'm/s^2', 0.0, desc='accelerometer white-noise std',
                             source='choice: MEMS accelerometer, ~0.6 mg rms at 1 kHz')
-    accel_bias: float = _p(0.0, 'm/s^2', -10.0, 10.0, desc='accelerometer bias (both axes)',
+    accel_bias: float = param_field(0.0, 'm/s^2', -10.0, 10.0, desc='accelerometer bias (both axes)',
                            source='choice')
-    accel_resolution: float = _p(0.0, 'm/s^2', 0.0,
+    accel_resolution: float = param_field(0.0, 'm/s^2', 0.0,
                                  desc='accelerometer quantisation step (0: none)',
                                  source='choice')
-    torque_noise: float = _p(1.0e-4, 'N*m', 0.0, desc='strain-gauge torque noise std',
+    torque_noise: float = param_field(1.0e-4, 'N*m', 0.0, desc='strain-gauge torque noise std',
                              source='choice')
-    torque_resolution: float = _p(0.0, 'N*m', 0.0, desc='torque quantisation step (0: none)',
+    torque_resolution: float = param_field(0.0, 'N*m', 0.0, desc='torque quantisation step (0: none)',
                                   source='choice')
 
 
@@ -328,11 +338,6 @@ class Config:
 def parameter_specs() -> list[tuple[str, Any, Mapping[str, Any]]]:
     """``(key, default, metadata)`` of every parameter, in declaration order."""
     return list(Config().items())
-
-
-def range_text(md: Mapping[str, Any]) -> str:
-    """Human-readable allowed range of a parameter's metadata, e.g. ``'[0, 1]'``."""
-    return _range_text(md)
 
 
 def flatten(tree: Mapping[str, Any], prefix: str = '') -> dict[str, Any]:
@@ -421,9 +426,10 @@ def defaults_yaml() -> str:
         if shown.endswith('...'):
             shown = shown[:-3].strip()
         lines.append(f'  {name}: {shown}'.ljust(36)
-                     + f'# {md["desc"]} [{md["unit"]}] {_range_text(md)} -- {md["source"]}')
+                     + f'# {md["desc"]} [{md["unit"]}] {range_text(md)} -- {md["source"]}')
     return '\n'.join(lines) + '\n'
 
 
 __all__ = ['Config', 'ConfigError', 'SECTIONS', 'load_config', 'parse_set', 'parameter_specs',
-           'read_config_file', 'defaults_yaml', 'flatten', 'range_text']
+           'read_config_file', 'defaults_yaml', 'flatten', 'range_text', 'check_value',
+           'param_field', 'param_metadata']

@@ -40,7 +40,7 @@ from typing import Any, Iterable, Mapping, Optional
 
 import numpy as np
 
-from drill_twin.config import _check_value
+from drill_twin.config import check_value
 from drill_twin.signals.dsp import find_peaks_spectrum, psd, StreamingLowpass, synchronous_ratio
 from drill_twin.errors import AnalysisError, ConfigError
 from drill_twin.signals.orbit import orbit_metrics
@@ -101,7 +101,7 @@ class AnalysisSettings:
 
     def __post_init__(self) -> None:
         for f in fields(self):
-            value = _check_value(f.name, getattr(self, f.name), f.metadata, f.default)
+            value = check_value(f.name, getattr(self, f.name), f.metadata, f.default)
             object.__setattr__(self, f.name, value)
 
     def check_rate(self, fs: float, what: str = 'the stream') -> None:

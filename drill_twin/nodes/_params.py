@@ -35,7 +35,7 @@ from rclpy.exceptions import ParameterNotDeclaredException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 
-from drill_twin.config import SECTIONS, Config, _check_value, parameter_specs, range_text
+from drill_twin.config import SECTIONS, Config, check_value, parameter_specs, range_text
 from drill_twin.errors import ConfigError
 
 INF = math.inf
@@ -155,7 +155,7 @@ class NodeParameters:
         try:
             for key, (default, md) in self._specs.items():
                 if key not in self._config_keys:
-                    _check_value(key, values[key], md, default)
+                    check_value(key, values[key], md, default)
             cfg_values = {k: values[k] for k in self._config_keys}
             if self._full:
                 Config.from_mapping(cfg_values)
@@ -168,7 +168,7 @@ class NodeParameters:
         return None
 
     def _normalised(self, values: Mapping[str, Any]) -> dict[str, Any]:
-        return {k: _check_value(k, v, self._specs[k][1], self._specs[k][0])
+        return {k: check_value(k, v, self._specs[k][1], self._specs[k][0])
                 for k, v in values.items()}
 
     def _on_set(self, params: list[Parameter]) -> SetParametersResult:
@@ -262,7 +262,7 @@ class NodeParameters:
             if isinstance(default, float) and p.type_ == Parameter.Type.INTEGER:
                 overrides[key] = p = Parameter(key, Parameter.Type.DOUBLE, float(p.value))
             # refuse with the contract's wording (key, value, range) before rclpy does
-            _check_value(key, p.value, md, default)
+            check_value(key, p.value, md, default)
 
 
 def _differs(a: Any, b: Any) -> bool:
