@@ -59,7 +59,7 @@ def child(executor_kind: str, duration: float, out_path: str, tick_rate: float) 
     from rclpy.task import Future
     from std_msgs.msg import Float64
 
-    from drill_twin.nodes._common import close_nodes, make_executor
+    from drill_twin.nodes.runtime import close_nodes, make_executor
     from drill_twin.nodes.rig import RigNode
     from drill_twin.nodes.sensors import AccelerometerNode, StrainGaugeNode
     from drill_twin.nodes.servo_drive import ServoDriveNode
@@ -143,7 +143,7 @@ def measure(executor_kind: str, duration: float, sub_qos: str, tick_rate: float)
     from rclpy.context import Context
     from rclpy.qos import QoSProfile, ReliabilityPolicy
 
-    from drill_twin.nodes._common import make_executor
+    from drill_twin.nodes.runtime import make_executor
 
     ctx = Context()
     rclpy.init(context=ctx)

@@ -168,7 +168,7 @@ def run_same(kind: str, args, path: str) -> dict:
     from rclpy.node import Node
     from rclpy.parameter import Parameter
 
-    from drill_twin.nodes._common import make_executor
+    from drill_twin.nodes.runtime import make_executor
     from drill_twin.nodes.recorder import RecorderNode
     ctx = rclpy.Context()
     rclpy.init(context=ctx, args=['bench', '--ros-args', '--log-level', 'warn'])

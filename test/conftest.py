@@ -10,7 +10,6 @@ tests start (they inherit the environment).
 from __future__ import annotations
 
 import os
-import time
 from typing import Callable
 
 import pytest
@@ -24,16 +23,8 @@ os.environ.pop('ROS_LOCALHOST_ONLY', None)  # deprecated in Jazzy; conflicts wit
 def spin_until(executor, predicate: Callable[[], bool], timeout: float,
                slice_s: float = 0.05) -> bool:
     """Spin ``executor`` until ``predicate()`` is true or ``timeout`` s pass; returns it."""
-    from rclpy.task import Future
-    never = Future()
-    deadline = time.monotonic() + timeout
-    while True:
-        if predicate():
-            return True
-        left = deadline - time.monotonic()
-        if left <= 0:
-            return bool(predicate())
-        executor.spin_until_future_complete(never, timeout_sec=min(slice_s, left))
+    from drill_twin.nodes.runtime import spin_until as spin
+    return spin(executor, predicate, timeout, slice_s)
 
 
 def spin_for(executor, seconds: float) -> None:
@@ -67,7 +58,7 @@ class Lab:
     """Nodes of one test, composed in one executor of the test's private context."""
 
     def __init__(self, context, executor_kind: str = 'events'):
-        from drill_twin.nodes._common import make_executor
+        from drill_twin.nodes.runtime import make_executor
         self.context = context
         self.executor = make_executor(executor_kind, context)
         self.nodes: list = []
@@ -99,7 +90,7 @@ class Lab:
         return call_service(self.executor, client, request, timeout)
 
     def close(self) -> None:
-        from drill_twin.nodes._common import close_nodes
+        from drill_twin.nodes.runtime import close_nodes
         close_nodes(self.nodes, self.executor)
         self.nodes = []
 

@@ -98,7 +98,7 @@ def test_installed_twin_publishes_and_exits_cleanly_on_sigint(install: Path, ros
     from rclpy.node import Node
     from sensor_msgs.msg import JointState
 
-    from drill_twin.nodes._common import make_executor
+    from drill_twin.nodes.runtime import make_executor
     from conftest import spin_until
 
     exe = install / 'drill_twin' / 'lib' / 'drill_twin' / 'twin'

@@ -236,7 +236,7 @@ def test_another_message_type_on_the_command_topic_never_arrives(drive_lab):
 FAULTY = textwrap.dedent('''
     import sys
     from std_msgs.msg import Empty
-    from drill_twin.nodes._common import run_nodes
+    from drill_twin.nodes.runtime import run_nodes
     from drill_twin.nodes.servo_drive import ServoDriveNode
 
     class FaultyDrive(ServoDriveNode):

@@ -117,18 +117,14 @@ def _context(args):
     return ctx
 
 
-def _spin(executor, ctx, until, timeout: float) -> bool:
+def _spin(executor, until, timeout: float) -> bool:
     """Spin until ``until()`` or SIGINT/SIGTERM or ``timeout`` s; True if ``until`` held."""
-    from rclpy.task import Future
+    from drill_twin.nodes.runtime import spin_until
     stop = threading.Event()
     previous = {s: signal.signal(s, lambda *_: stop.set())
                 for s in (signal.SIGINT, signal.SIGTERM)}
-    never = Future()
-    deadline = time.monotonic() + timeout
     try:
-        while not stop.is_set() and ctx.ok() and not until() \
-                and time.monotonic() < deadline:
-            executor.spin_until_future_complete(never, timeout_sec=0.1)
+        spin_until(executor, lambda: stop.is_set() or until(), timeout)
     finally:
         for s, h in previous.items():
             signal.signal(s, h)
@@ -139,7 +135,7 @@ def _run_live(args, profile) -> dict:
     import rclpy
     from rclpy.parameter import Parameter
 
-    from drill_twin.nodes._common import make_executor
+    from drill_twin.nodes.runtime import make_executor
     from drill_twin.nodes.operator import OperatorNode, PerformanceMonitor
     from drill_twin.nodes.rig import RigNode
     from drill_twin.nodes.sensors import AccelerometerNode, StrainGaugeNode
@@ -162,11 +158,11 @@ def _run_live(args, profile) -> dict:
             add(analysis)
         monitor = add(PerformanceMonitor(context=ctx))
         # let the recorder and every subscriber discover the publishers first
-        _spin(executor, ctx, lambda: False, 1.5 if recorder else 0.5)
+        _spin(executor, lambda: False, 1.5 if recorder else 0.5)
         operator = add(OperatorNode(profile, args.duration, context=ctx))
         t0 = time.monotonic()
-        finished = _spin(executor, ctx, lambda: operator.done, args.duration + 30.0)
-        _spin(executor, ctx, lambda: False, 0.3)       # last messages in flight
+        finished = _spin(executor, lambda: operator.done, args.duration + 30.0)
+        _spin(executor, lambda: False, 0.3)       # last messages in flight
         wall = time.monotonic() - t0
         return {'mode': 'live', 'finished': finished, 'wall_s': wall,
                 'commands': operator.commands_sent, 'drive_rejected': drive.rejected,
@@ -193,7 +189,7 @@ class _Composition:
 
     def shutdown(self) -> None:
         """The drive ramps to rest first, then every node closes (final publications)."""
-        from drill_twin.nodes._common import close_nodes, stop_nodes
+        from drill_twin.nodes.runtime import close_nodes, stop_nodes
         stop_nodes(self.nodes)
         close_nodes(self.nodes, self.executor)
 
@@ -231,7 +227,7 @@ def _run_replay(args) -> dict:
     from rclpy.parameter import Parameter
 
     from drill_twin.recording.mcap_io import summary
-    from drill_twin.nodes._common import make_executor
+    from drill_twin.nodes.runtime import make_executor
     from drill_twin.nodes.operator import PerformanceMonitor
     from drill_twin.nodes.replay import ReplayNode
     from drill_twin.nodes.twin import TwinNode
@@ -259,13 +255,13 @@ def _run_replay(args) -> dict:
             Parameter('file', value=str(args.replay)), Parameter('clock', value=True),
             Parameter('rate', value=float(args.rate)),
             Parameter('topics', Parameter.Type.STRING_ARRAY, list(MEASURED_TOPICS))]))
-        _spin(executor, ctx, lambda: False, 1.5)
+        _spin(executor, lambda: False, 1.5)
         t0 = time.monotonic()
         replay.start()
-        finished = _spin(executor, ctx, replay.finished.is_set,
+        finished = _spin(executor, replay.finished.is_set,
                          (replay.replayer.end_ns - replay.replayer.start_ns) * 1e-9
                          / args.rate + 60.0)
-        _spin(executor, ctx, lambda: False, 0.5)
+        _spin(executor, lambda: False, 0.5)
         if replay.error:
             raise replay.error
         return {'mode': 'replay', 'finished': finished, 'wall_s': time.monotonic() - t0,

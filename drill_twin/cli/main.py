@@ -97,6 +97,7 @@ def _add_simulate(sub: argparse._SubParsersAction) -> None:
 
 
 def cmd_simulate(args: argparse.Namespace) -> int:
+    from drill_twin.cli.progress import ProgressBar
     from drill_twin.recording.mcap_io import McapRecorder
     from drill_twin.studies.simulate import default_start_ns, run_simulation
 
@@ -104,13 +105,13 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     cfg = config_from_args(args)
     profile = profile_from_args(args, cfg, args.duration)
     check_profile(cfg, profile)
-    bar = _progress_bar(args.duration, 'simulate', disable=args.no_progress)
+    bar = ProgressBar(args.duration, 'simulate', 'model-s', disable=args.no_progress,
+                      bar_format='{l_bar}{bar}| {n:.0f}/{total:.0f} s [{elapsed}<{remaining}]')
     # chunks close by size, not wall time, so the same seed gives the same bytes
-    with McapRecorder(args.out, overwrite=args.overwrite, flush_interval_s=None) as rec:
+    with bar, McapRecorder(args.out, overwrite=args.overwrite, flush_interval_s=None) as rec:
         result = run_simulation(cfg, args.duration, rec, profile=profile,
                                 start_ns=default_start_ns(), drive_rate=args.drive_rate,
                                 start_at_speed=args.start_at_speed, progress=bar.update_to)
-    bar.close()
     print(f'wrote {args.out}: {result.duration_s:g} s of model time, '
           f'{sum(result.counts.values())} messages')
     print(result.describe(cfg.clearance))
@@ -126,28 +127,6 @@ def print_recording_summary(path: str) -> None:
     for topic, t in info['topics'].items():
         rate = f'{t["rate_hz"]:.1f}' if t.get('rate_hz') else '-'
         print(f'{topic:<22} {t["type"]:<32} {t["count"]:>8} {rate:>9}')
-
-
-class _Bar:
-    def __init__(self, total: float, desc: str, disable: bool):
-        self._bar = None
-        if not disable:
-            from tqdm import tqdm
-            self._bar = tqdm(total=total, desc=desc, unit='model-s', file=sys.stderr,
-                             bar_format='{l_bar}{bar}| {n:.0f}/{total:.0f} s '
-                             '[{elapsed}<{remaining}]')
-
-    def update_to(self, value: float) -> None:
-        if self._bar is not None:
-            self._bar.update(value - self._bar.n)
-
-    def close(self) -> None:
-        if self._bar is not None:
-            self._bar.close()
-
-
-def _progress_bar(total: float, desc: str, disable: bool = False) -> _Bar:
-    return _Bar(total, desc, disable or not sys.stderr.isatty())
 
 
 # -- config --------------------------------------------------------------------------------

@@ -2,10 +2,6 @@
 from __future__ import annotations
 
 import argparse
-from collections.abc import Callable
-import sys
-import threading
-import warnings
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -52,60 +48,34 @@ def replay_parameters(args: argparse.Namespace) -> list:
     return params
 
 
-def _warning_printer() -> Callable[..., None]:
-    """``warnings.showwarning`` as one line per warning, each message once (the summary and
-    the replay read a damaged file twice)."""
-    seen: set[str] = set()
-
-    def show(message, category, filename, lineno, file=None, line=None) -> None:
-        text = str(message)
-        if text not in seen:
-            seen.add(text)
-            print(f'drill-twin replay: warning: {text}', file=sys.stderr)
-    return show
-
-
 def cmd_replay(args: argparse.Namespace) -> int:
-    previous = warnings.showwarning
-    warnings.showwarning = _warning_printer()
-    try:
+    from drill_twin.cli.progress import warnings_as_lines
+    with warnings_as_lines('drill-twin replay'):
         return _replay(args)
-    finally:
-        warnings.showwarning = previous
 
 
 def _replay(args: argparse.Namespace) -> int:
     import rclpy
     from rclpy.signals import SignalHandlerOptions
-    from drill_twin.nodes._common import close_nodes, make_executor, spin_until_stopped
+    from drill_twin.cli.progress import ProgressBar
+    from drill_twin.nodes.runtime import close_nodes, make_executor, spin_until
     from drill_twin.nodes.replay import ReplayNode
     context = rclpy.Context()
     rclpy.init(context=context, signal_handler_options=SignalHandlerOptions.NO)
-    stop = threading.Event()
     node = executor = None
     try:
         node = ReplayNode(context=context, parameter_overrides=replay_parameters(args))
         executor = make_executor('events', context=context)
         executor.add_node(node)
         node.start()
-        bar = None
-        if not args.no_progress and sys.stderr.isatty():
-            from tqdm import tqdm
-            bar = tqdm(total=100, desc='replay', unit='%', file=sys.stderr)
-
-        def watch() -> None:
-            while not node.finished.wait(0.25):
-                if bar is not None:
-                    bar.update(int(100 * node.replayer.progress) - bar.n)
-            stop.set()
-
-        threading.Thread(target=watch, daemon=True).start()
-        try:
-            spin_until_stopped(executor, stop, context=context)
-        except KeyboardInterrupt:
-            pass
-        if bar is not None:
-            bar.close()
+        with ProgressBar(100, 'replay', '%', disable=args.no_progress) as bar:
+            def finished() -> bool:
+                bar.update_to(int(100 * node.replayer.progress))
+                return node.finished.is_set()
+            try:
+                spin_until(executor, finished, slice_s=0.2)
+            except KeyboardInterrupt:
+                pass
         stats = node.replayer.stats
         late = stats.lateness_summary()
         print(f'replayed {sum(stats.published.values())} messages on '

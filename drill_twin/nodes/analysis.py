@@ -24,7 +24,8 @@ from drill_twin.contract import DRIVE_JOINT, ROTOR_JOINTS
 from drill_twin.errors import ConfigError, DrillTwinError
 from drill_twin.analysis.live import (AnalysisResult, AnalysisSettings, ERROR, LiveAnalyzer,
                                   OK, PSD_ROWS, settings_specs, WARN)
-from drill_twin.nodes._common import reliable, run_nodes, set_stamp, stamp_ns, STATE_QOS
+from drill_twin.nodes._common import reliable, set_stamp, stamp_ns, STATE_QOS
+from drill_twin.nodes.runtime import run_nodes
 from drill_twin.nodes._params import extra, NodeParameters
 
 __all__ = ['AnalysisNode', 'main', 'format_value']

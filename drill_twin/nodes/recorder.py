@@ -91,7 +91,7 @@ import yaml
 from drill_twin.contract import msgdefs
 from drill_twin.errors import ConfigError, RecordingError
 from drill_twin.recording.mcap_io import McapRecorder
-from drill_twin.nodes._common import run_nodes
+from drill_twin.nodes.runtime import run_nodes
 
 __all__ = ['RecorderNode', 'installed_definition', 'main', 'offered_qos_yaml',
            'subscription_qos']

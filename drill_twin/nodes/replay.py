@@ -182,7 +182,7 @@ def main(args: Optional[list] = None) -> int:
     """``ros2 run drill_twin replay --ros-args -p file:=FILE``; ends when the replay ends."""
     import signal
 
-    from drill_twin.nodes._common import close_nodes, make_executor, spin_until_stopped
+    from drill_twin.nodes.runtime import close_nodes, make_executor, spin_until
     argv = list(sys.argv if args is None else args)
     rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO)
     stop = threading.Event()
@@ -195,10 +195,7 @@ def main(args: Optional[list] = None) -> int:
         executor = make_executor('events')
         executor.add_node(node)
         node.start()
-        watcher = threading.Thread(target=lambda: (node.finished.wait(), stop.set()),
-                                   daemon=True)
-        watcher.start()
-        spin_until_stopped(executor, stop)
+        spin_until(executor, lambda: stop.is_set() or node.finished.is_set(), slice_s=0.2)
         return 1 if node.error else 0
     except DrillTwinError as exc:
         print(f'replay: {exc}', file=sys.stderr)

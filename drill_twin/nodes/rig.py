@@ -14,8 +14,9 @@ from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 from drill_twin.contract import ROTOR_JOINTS, STATOR_FRAME
 from drill_twin.model.rotor import Outputs
 from drill_twin.model.physics import OUT_NAMES
-from drill_twin.nodes._common import STATE_QOS, run_nodes, split_stamps, stream_qos
+from drill_twin.nodes._common import STATE_QOS, split_stamps, stream_qos
 from drill_twin.nodes._model_node import ModelNode
+from drill_twin.nodes.runtime import run_nodes
 
 #: column labels of /rig/samples (dim[1].label, comma-separated)
 SAMPLE_COLUMNS = ('t_sec', 't_nsec') + OUT_NAMES

@@ -17,9 +17,10 @@ from std_msgs.msg import Float64MultiArray
 from drill_twin.contract import UNUSED_COVARIANCE, accel_covariance
 from drill_twin.model.rotor import Outputs
 from drill_twin.model.sensors import Accelerometer, StrainGauge
-from drill_twin.nodes._common import STATE_QOS, run_nodes, split_stamps, stream_qos
+from drill_twin.nodes._common import STATE_QOS, split_stamps, stream_qos
 from drill_twin.nodes._params import NodeParameters
 from drill_twin.nodes.rig import parse_samples
+from drill_twin.nodes.runtime import run_nodes
 
 #: frame of /rig/torque (the strain gauge sits on the shaft; same as the offline simulator)
 SHAFT_FRAME = 'shaft'

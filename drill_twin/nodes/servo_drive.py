@@ -41,7 +41,8 @@ from std_srvs.srv import SetBool, Trigger
 from drill_twin.contract import DRIVE_JOINT
 from drill_twin.model.drive import DriveController
 from drill_twin.errors import CommandRejected
-from drill_twin.nodes._common import COMMAND_QOS, STATE_QOS, run_nodes, set_stamp
+from drill_twin.nodes._common import COMMAND_QOS, STATE_QOS, set_stamp
+from drill_twin.nodes.runtime import run_nodes
 from drill_twin.nodes._params import NodeParameters, extra
 
 #: the effort falls back to 0 when the rig's sample bus is older than this

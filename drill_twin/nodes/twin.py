@@ -14,10 +14,11 @@ from sensor_msgs.msg import Imu, JointState
 from drill_twin.contract import STATOR_FRAME, UNUSED_COVARIANCE, accel_covariance
 from drill_twin.model.rotor import Outputs
 from drill_twin.model.sensors import true_acceleration
-from drill_twin.nodes._common import run_nodes, split_stamps, stream_qos
+from drill_twin.nodes._common import split_stamps, stream_qos
 from drill_twin.nodes._model_node import ModelNode
 from drill_twin.nodes._params import extra
 from drill_twin.nodes.rig import publish_rotor_states, rotor_state_message
+from drill_twin.nodes.runtime import run_nodes
 
 
 #: the lowest non-zero twin publish rate, Hz

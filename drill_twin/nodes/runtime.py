@@ -1,0 +1,174 @@
+"""Running the drill_twin nodes: executors, bounded spinning, the ``main`` runner, shutdown.
+
+The executables default to ``rclpy.experimental.EventsExecutor``: of the three executors
+it costs the least CPU and has the lowest twin latency with the whole lab composed, and
+the MultiThreadedExecutor misses timer ticks (figures: ``bench/README.md``,
+``bench/bench_nodes.py``).
+"""
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+import threading
+import time
+import traceback
+from typing import Callable, Iterable, Sequence
+
+import rclpy
+from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
+from rclpy.executors import (ExternalShutdownException, MultiThreadedExecutor,
+                             SingleThreadedExecutor)
+from rclpy.node import Node
+from rclpy.signals import SignalHandlerOptions
+from rclpy.task import Future
+
+from drill_twin.errors import DrillTwinError
+
+EXECUTORS = ('events', 'single', 'multi')
+DEFAULT_EXECUTOR = 'events'
+
+
+def make_executor(kind: str, context=None):
+    """'events' (rclpy.experimental.EventsExecutor), 'single' or 'multi'."""
+    if kind == 'events':
+        from rclpy.experimental import EventsExecutor
+        return EventsExecutor(context=context)
+    if kind == 'single':
+        return SingleThreadedExecutor(context=context)
+    if kind == 'multi':
+        return MultiThreadedExecutor(context=context)
+    raise ValueError(f'executor {kind!r} is invalid: expected events, single or multi')
+
+
+def spin_until(executor, until: Callable[[], bool] | None = None,
+               timeout: float | None = None, slice_s: float = 0.1) -> bool:
+    """Spin ``executor`` in bounded slices until ``until()`` holds, or time runs out.
+
+    Also stops when the executor's context shuts down. Bounded slices are what make
+    SIGINT work with every executor: a Python signal handler only runs when control is
+    back in the interpreter, and the EventsExecutor's ``spin()`` never returns there.
+
+    Parameters
+    ----------
+    executor : rclpy executor
+    until : callable, optional
+        Condition checked between slices; None spins until ``timeout`` or shutdown.
+    timeout : float, optional
+        Longest spin, s (None: no limit).
+    slice_s : float
+        Longest single ``spin_until_future_complete``, s.
+
+    Returns
+    -------
+    bool
+        ``until()`` at the end (False without ``until``).
+    """
+    done = until if until is not None else (lambda: False)
+    never = Future()
+    deadline = None if timeout is None else time.monotonic() + timeout
+    context = executor.context
+    while not done() and context.ok():
+        left = slice_s if deadline is None else min(slice_s, deadline - time.monotonic())
+        if left <= 0:
+            break
+        executor.spin_until_future_complete(never, timeout_sec=left)
+    return bool(done())
+
+
+def run_nodes(factories: Sequence[Callable[[], Node]], args: list[str] | None = None,
+              prog: str = 'drill_twin') -> int:
+    """The body of every node's ``main``: init, build nodes, spin, safe shutdown.
+
+    Non-ROS option: ``--executor {events,single,multi}`` (default events).
+
+    Shutdown, whatever ends the spin -- SIGINT, SIGTERM, an external context shutdown or
+    an exception escaping a callback (every executor re-raises it from its spin) -- runs
+    :func:`stop_nodes` (the drive's controlled stop: ramp to zero while publishing; a
+    second SIGINT/SIGTERM cuts it short), then each node's ``close()`` while the context
+    is still valid (the drive halts and publishes its final zero state), then destroys
+    the nodes. Exit status: 0 after a signal or external shutdown; 2 for start-up errors
+    (a parameter out of range, ...: one line on stderr); 1 after an exception in a
+    callback (traceback on stderr: the software state is suspect, so the process does not
+    carry on, it stops the drive and reports failure to whatever supervises it).
+    """
+    argv = list(sys.argv if args is None else args)
+    ros_free = rclpy.utilities.remove_ros_args(argv)
+    parser = argparse.ArgumentParser(prog=prog)
+    parser.add_argument('--executor', choices=EXECUTORS, default=DEFAULT_EXECUTOR,
+                        help='rclpy executor (default: %(default)s)')
+    opts = parser.parse_args(ros_free[1:])
+    rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO)
+    stop = threading.Event()
+    abort = threading.Event()
+
+    def on_signal(*_) -> None:
+        (abort if stop.is_set() else stop).set()
+
+    previous = {}
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        previous[sig] = signal.signal(sig, on_signal)
+    nodes: list[Node] = []
+    executor = None
+    rc = 0
+    try:
+        try:
+            for factory in factories:
+                nodes.append(factory())
+            executor = make_executor(opts.executor)
+            for node in nodes:
+                executor.add_node(node)
+        except (DrillTwinError, InvalidParameterValueException,
+                InvalidParameterTypeException) as exc:
+            print(f'{prog}: {exc}', file=sys.stderr)
+            rc = 2
+        else:
+            spin_until(executor, stop.is_set, slice_s=0.2)
+    except ExternalShutdownException:
+        pass
+    except Exception:  # noqa: BLE001 - a failed callback: stop safely, report, exit 1
+        print(f'{prog}: unexpected error in a callback, shutting down:', file=sys.stderr)
+        traceback.print_exc()
+        rc = 1
+    finally:
+        stop.set()
+        stop_nodes(nodes, abort)
+        close_nodes(nodes, executor)
+        rclpy.try_shutdown()
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    return rc
+
+
+def stop_nodes(nodes: Iterable[Node], abort: threading.Event | None = None) -> None:
+    """Run each node's ``controlled_stop(abort=...)`` (if any): the drive ramps to rest.
+
+    Call before :func:`close_nodes` wherever nodes with actuators are shut down.
+    """
+    for node in nodes:
+        stop = getattr(node, 'controlled_stop', None)
+        if stop is not None:
+            try:
+                stop(abort=abort)
+            except Exception as exc:  # noqa: BLE001 - shutdown must go on
+                print(f'{node.get_name()}: error in the controlled stop: {exc}',
+                      file=sys.stderr)
+
+
+def close_nodes(nodes: Iterable[Node], executor=None) -> None:
+    """Run each node's ``close()`` (final publications), then destroy the nodes."""
+    for node in nodes:
+        close = getattr(node, 'close', None)
+        if close is not None:
+            try:
+                close()
+            except Exception as exc:  # noqa: BLE001 - shutdown must go on
+                print(f'{node.get_name()}: error while closing: {exc}', file=sys.stderr)
+    if executor is not None:
+        executor.shutdown()
+    for node in nodes:
+        node.destroy_node()
+
+
+__all__ = ['EXECUTORS', 'DEFAULT_EXECUTOR', 'make_executor', 'spin_until', 'run_nodes',
+           'stop_nodes', 'close_nodes']
