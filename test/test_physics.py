@@ -8,6 +8,8 @@ from drill_twin.model import _numba_kernels as K
 from drill_twin.model import physics as P
 from drill_twin.config import Config
 from drill_twin.model.rotor import Model
+from drill_twin.model.stability import growth_rate, whirl_threshold_closed_form
+from drill_twin.studies.sweep import run_case, SweepSettings
 
 RPM = math.pi / 30
 
@@ -72,22 +74,31 @@ def _unbalance_amplitude(cfg, omega):
     return me * omega**2 / den
 
 
-@pytest.mark.parametrize('mud,rpm', [(True, 20), (True, 50), (True, 70),
+@pytest.mark.parametrize('mud,rpm', [(True, 20), (True, 50), (True, 60),
                                      (False, 15), (False, 50), (False, 100)])
 def test_linear_unbalance_response(mud, rpm):
-    """Steady synchronous whirl, no contact: amplitude and phase of the closed form."""
+    """Steady synchronous whirl, no contact: amplitude and phase of the closed form,
+    reached from 20 % off the orbit (so the orbit must attract, not just exist)."""
     # c_l raised so the free transient decays within the run; D, lambda, m_f as shipped.
     cfg = Config().replace(**{'mud.enabled': mud, 'shaft.lateral_damping': 0.3})
     omega = rpm * RPM
+    sigma = growth_rate(cfg, omega)
+    # with c_l = 0.3 the mud whirl threshold is 66.8 rpm: above it the synchronous orbit
+    # is an unstable periodic orbit, not a forced response one can observe
+    assert sigma < 0, 'case must be below the whirl threshold'
     z_ref = _unbalance_amplitude(cfg, omega)
     assert abs(z_ref) < 0.8 * cfg.clearance, 'case must stay out of contact'
     m = Model(cfg, sample_rate=500.0)
     s = np.zeros(8)
-    s[0], s[1] = z_ref.real, z_ref.imag              # start on the analytic orbit
+    # off the orbit by 20 % (not from the centre: the overshoot of that transient reaches
+    # the stator at 100 rpm dry, and a rub there sustains itself)
+    s[0], s[1] = 1.2 * z_ref.real, 1.2 * z_ref.imag
     s[3], s[4] = (1j * omega * z_ref).real, (1j * omega * z_ref).imag
     s[5] = s[7] = omega
     m.reset(s)
-    m.advance(500 * 20, omega)                       # let the twist settle
+    # the free motion decays at sigma (test_whirl_threshold_in_the_time_domain checks that
+    # rate): settle until the 20 % offset is below 2e-4 |z_ref|
+    m.advance(int(500 * math.log(1e-3) / sigma), omega)
     out = m.advance(500 * 10, omega)
     assert out.normal_force.max() == 0.0
     z = (out.x + 1j * out.y) * np.exp(-1j * out.beta)  # in the unbalance frame
@@ -98,6 +109,58 @@ def test_linear_unbalance_response(mud, rpm):
     phase_err = np.angle(z_sim / z_ref)
     assert abs(phase_err) < 0.01  # rad
     assert np.std(np.abs(z)) / abs(z_ref) < 0.01     # circular synchronous orbit
+
+
+#: initial offset of the threshold runs, m: any amplitude would do (the model is exactly
+#: linear without unbalance and contact); small, so a growing run stays off the stator
+X0_THRESHOLD = 1e-6
+
+
+@pytest.mark.parametrize('c_l', [0.1, 0.3])           # shipped, and the forced-response case
+@pytest.mark.parametrize('side', [0.99, 1.01])
+def test_whirl_threshold_in_the_time_domain(c_l, side):
+    """1 % below the closed-form threshold an offset of the centred rotor decays, 1 % above
+    it grows, in both cases at the rate of the linearised eigenvalues (growth_rate)."""
+    cfg = Config().replace(**{'shaft.lateral_damping': c_l, 'unbalance.radius': 0.0,
+                              'initial.x': X0_THRESHOLD})
+    omega = side * whirl_threshold_closed_form(cfg)
+    sigma = growth_rate(cfg, omega)
+    assert (sigma < 0) == (side < 1)
+    # no unbalance: the spin stays exactly at omega, so the lateral motion is the linear
+    # system of stability.py; a growing run ends before it can reach 10 % of the clearance
+    # (the start excites the growing mode up to ~4 X0)
+    duration = 240.0 if sigma < 0 else min(240.0, math.log(0.1 * cfg.clearance
+                                                           / X0_THRESHOLD) / sigma)
+    fs = 50.0
+    m = Model(cfg, sample_rate=fs, omega0=omega)
+    out = m.advance(int(duration * fs), omega)
+    assert out.normal_force.max() == 0.0
+    np.testing.assert_array_equal(out.betadot, omega)
+    t = out.t_ns * 1e-9
+    late = t >= duration / 2                          # the other mode has died out by then
+    rate = np.polyfit(t[late], np.log(np.hypot(out.x, out.y)[late]), 1)[0]
+    # measured: agreement to 2e-5 (c_l = 0.1, where the two modes are close) and 1e-11
+    assert rate == pytest.approx(sigma, rel=1e-3)
+
+
+def test_sweep_linear_stable_column_matches_the_time_response():
+    """The sweep's ``linear_stable`` against its own run (from rest, through the servo ramp,
+    no unbalance): stable cases end below their 1 mm start, unstable ones on the stator."""
+    cfg = Config().replace(**{'unbalance.radius': 0.0})
+    threshold = whirl_threshold_closed_form(cfg)
+    settings = SweepSettings(duration=60.0, transient=40.0)
+    # not closer than 5 % below the threshold: the ramp leaves a torsional oscillation
+    # whose spin overshoot (~+6 %) pumps the offset while it lasts (at 0.97-0.99 of the
+    # threshold the offset is still 1-2 mm at 60 s); with the unbalance on, that transient
+    # can even start a rub that persists although the centred rotor is stable
+    for fraction in (0.8, 0.9, 0.95, 1.01, 1.05, 1.2):
+        row = run_case(cfg.replace(**{'drive.speed': fraction * threshold}), settings)
+        assert row['linear_stable'] == (fraction < 1), (fraction, row['growth_rate_per_s'])
+        if row['linear_stable']:
+            assert row['max_radius_m'] < cfg.initial.x, (fraction, row)
+            assert row['contact_fraction'] == 0.0
+        else:
+            assert row['contact_fraction'] > 0.5, (fraction, row)
 
 
 @pytest.mark.parametrize('mud', [False, True])
