@@ -14,11 +14,13 @@ import os
 from pathlib import Path
 import re
 import signal
+import struct
 import subprocess
 import sys
 import time
 import warnings
 
+from mcap.opcode import Opcode
 from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
 import numpy as np
@@ -514,8 +516,19 @@ def test_recording_survives_sigkill(tmp_path):
         assert [m.data for *_, m in iter_messages(fixed)] == seqs
 
 
-@pytest.mark.parametrize('keep', [0.35, 0.7, 0.97])
-def test_truncated_file_yields_a_prefix_and_warns(tmp_path, keep):
+def _data_end_offset(data: bytes) -> int:
+    """Offset of the DataEnd record: every message is before it, the summary after."""
+    pos = 8
+    while pos + 9 <= len(data):
+        opcode, length = struct.unpack_from('<BQ', data, pos)
+        if opcode == Opcode.DATA_END:
+            return pos
+        pos += 9 + length
+    raise AssertionError('no DataEnd record')
+
+
+@pytest.mark.parametrize('keep,lost', [(0.35, 'data'), (0.7, 'data'), (0.97, 'summary')])
+def test_truncated_file_yields_a_prefix_and_warns(tmp_path, keep, lost):
     path = tmp_path / 'full.mcap'
     written = write_series(path, n=400)
     data = path.read_bytes()
@@ -524,7 +537,11 @@ def test_truncated_file_yields_a_prefix_and_warns(tmp_path, keep):
     with pytest.warns(RecordingWarning, match='recover'):
         got = [(t, m.data) for topic, _, t, _, m in iter_messages(cut)
                if topic == '/drive/command']
-    assert 0 < len(got) < len(written) or keep > 0.9
+    assert lost == ('data' if int(len(data) * keep) < _data_end_offset(data) else 'summary')
+    if lost == 'data':
+        assert 0 < len(got) < len(written)      # a strict prefix
+    else:
+        assert len(got) == len(written)          # only the index is lost: every message
     assert got == written[:len(got)]
     fixed = tmp_path / 'fixed.mcap'
     with pytest.warns(RecordingWarning):
