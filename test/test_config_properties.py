@@ -32,6 +32,19 @@ def _same(a, b) -> bool:
     return a == b
 
 
+def _assert_kept(cfg: Config, key: str, value) -> None:
+    """Accepted: the stored value is the given one (numbers may be coerced, never clamped)."""
+    stored = cfg.to_dict()[key]
+    if isinstance(value, str):
+        parsed = yaml.safe_load(value) if value.strip() else value
+        assert _same(stored, value) or _same(stored, parsed) or stored == float(value), \
+            (key, value, stored)
+    else:
+        assert _same(float(stored) if not isinstance(stored, (bool, str)) else stored,
+                     float(value) if not isinstance(value, (bool, str)) else value), \
+            (key, value, stored)
+
+
 @settings(max_examples=400, deadline=None)
 @given(key=st.sampled_from(KEYS), value=values)
 def test_mapping_values_are_kept_or_refused_by_key(key, value):
@@ -40,18 +53,14 @@ def test_mapping_values_are_kept_or_refused_by_key(key, value):
     except ConfigError as exc:
         assert key in str(exc)
         return
-    stored = cfg.to_dict()[key]
-    # accepted: the stored value is the given one (numbers may be coerced, never clamped)
-    if isinstance(value, str):
-        parsed = yaml.safe_load(value) if value.strip() else value
-        assert _same(stored, value) or _same(stored, parsed) or stored == float(value)
-    else:
-        assert _same(float(stored) if not isinstance(stored, (bool, str)) else stored,
-                     float(value) if not isinstance(value, (bool, str)) else value)
+    _assert_kept(cfg, key, value)
 
 
 @settings(max_examples=150, deadline=None)
-@given(key=st.sampled_from(KEYS), text=st.text(max_size=15))
+@given(key=st.sampled_from(KEYS),
+       text=st.one_of(st.text(max_size=15), st.floats().map(repr),
+                      st.integers(-10**6, 10**6).map(str),
+                      st.sampled_from(['true', 'false', 'stator', 'chuck', '1e-3', ' 2 '])))
 def test_set_strings_are_kept_or_refused_by_key(key, text):
     try:
         overrides = parse_set([f'{key}={text}'])
@@ -59,7 +68,7 @@ def test_set_strings_are_kept_or_refused_by_key(key, text):
     except ConfigError as exc:
         assert key in str(exc) or '--set' in str(exc)
         return
-    assert key in cfg.to_dict()
+    _assert_kept(cfg, key, overrides[key])
 
 
 @settings(max_examples=100, deadline=None,
@@ -78,8 +87,8 @@ def test_config_files_are_kept_or_refused_by_key(tmp_path, items):
         # the message names one of the keys in the file (or the file itself)
         assert any(k in str(exc) for k in items) or str(path) in str(exc)
         return
-    for key in items:
-        assert key in cfg.to_dict()
+    for key, value in items.items():
+        _assert_kept(cfg, key, value)
 
 
 @settings(max_examples=30, deadline=None,
