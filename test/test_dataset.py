@@ -15,10 +15,22 @@ import pytest
 from drill_twin.cli.main import main
 from drill_twin.recording.dataset import DatasetWarning, load_recording
 from drill_twin.errors import AnalysisError, RecordingError
-from drill_twin.recording.mcap_io import iter_messages, McapRecorder, RecordingWarning
-from drill_twin.studies.simulate import imu, rotor_joint_state
+from drill_twin.recording.format import RecordingWarning
+from drill_twin.recording.reader import iter_messages
+from drill_twin.recording.writer import McapRecorder
+from drill_twin.contract import CONTRACT, accel_covariance
+from drill_twin.contract.messages import message_dict
 
 T0 = 1_600_000_000_000_000_000  # ns
+
+
+def imu(ts, frame, ax, ay, variance):
+    return message_dict('/rig/accel', ts, {'ax': ax, 'ay': ay}, frame,
+                        linear_acceleration_covariance=list(accel_covariance(variance)))
+
+
+def rotor_joint_state(ts, *values):
+    return message_dict('/rig/truth', ts, dict(zip(CONTRACT['/rig/truth'].column_names, values)))
 
 
 @pytest.fixture(scope='module')

@@ -11,7 +11,8 @@ feeds which topic field, with its unit::
       /drive/state: {velocity: {column: speed, unit: rpm}}        # angle integrated if absent
       /rig/truth:   {x: {column: dx, unit: mm}, y: {column: dy, unit: mm}}
 
-Each field takes ``unit`` (one of :data:`UNITS` for its quantity) and optionally ``scale``
+Each field takes ``unit`` (one of ``contract.units.INPUT_UNITS`` for its quantity: that of
+the contract column it feeds) and optionally ``scale``
 (a calibration factor applied before the unit conversion, e.g. V -> g). Errors name the
 mapping entry, the column and what was expected.
 """
@@ -27,39 +28,28 @@ from typing import Any, Mapping
 import numpy as np
 import yaml
 
-from drill_twin.contract import DRIVE_JOINT, ROTOR_JOINTS, STATOR_FRAME, TOPICS, split_ns
+from drill_twin.contract import CONTRACT, TOPICS
+from drill_twin.contract.messages import encoder
+from drill_twin.contract.units import INPUT_UNITS as UNITS, NS_PER_S, quantity
 from drill_twin.errors import DrillTwinError
-from drill_twin.studies.simulate import imu
 
-G = 9.80665
 #: Stamps must fit builtin_interfaces/Time (int32 seconds) and MCAP (unsigned) log times.
-MAX_STAMP_NS = (2 ** 31 - 1) * 1_000_000_000
+MAX_STAMP_NS = (2 ** 31 - 1) * NS_PER_S
 
-# quantity -> unit -> factor to SI
-UNITS: dict[str, dict[str, float]] = {
-    'time': {'s': 1.0, 'ms': 1e-3, 'us': 1e-6, 'ns': 1e-9},
-    'acceleration': {'m/s^2': 1.0, 'mm/s^2': 1e-3, 'g': G},
-    'length': {'m': 1.0, 'mm': 1e-3, 'um': 1e-6},
-    'velocity': {'m/s': 1.0, 'mm/s': 1e-3},
-    'angle': {'rad': 1.0, 'deg': math.pi / 180, 'rev': 2 * math.pi},
-    'angular_velocity': {'rad/s': 1.0, 'rpm': math.pi / 30, 'Hz': 2 * math.pi,
-                         'deg/s': math.pi / 180},
-    'torque': {'N*m': 1.0, 'N*mm': 1e-3},
-    'force': {'N': 1.0, 'kN': 1e3},
-}
-
-# topic -> field -> quantity (fields a mapping may fill)
+# topic -> mapping field -> the contract column it fills
 FIELDS: dict[str, dict[str, str]] = {
-    '/rig/accel': {'x': 'acceleration', 'y': 'acceleration'},
-    '/twin/accel': {'x': 'acceleration', 'y': 'acceleration'},
-    '/rig/torque': {'z': 'torque'},
-    '/drive/state': {'position': 'angle', 'velocity': 'angular_velocity', 'effort': 'torque'},
-    '/drive/command': {'data': 'angular_velocity'},
-    '/rig/truth': {'x': 'length', 'y': 'length', 'twist': 'angle', 'vx': 'velocity',
-                   'vy': 'velocity', 'twist_rate': 'angular_velocity'},
-    '/twin/mud_force': {'x': 'force', 'y': 'force'},
-    '/twin/contact_force': {'x': 'force', 'y': 'force'},
+    '/rig/accel': {'x': 'ax', 'y': 'ay'},
+    '/twin/accel': {'x': 'ax', 'y': 'ay'},
+    '/rig/torque': {'z': 'tz'},
+    '/drive/state': {'position': 'phi', 'velocity': 'omega', 'effort': 'effort'},
+    '/drive/command': {'data': 'command'},
+    '/rig/truth': {'x': 'x', 'y': 'y', 'twist': 'twist', 'vx': 'xd', 'vy': 'yd',
+                   'twist_rate': 'twist_rate'},
+    '/twin/mud_force': {'x': 'fx', 'y': 'fy'},
+    '/twin/contact_force': {'x': 'fx', 'y': 'fy'},
 }
+#: topics whose frame_id a mapping may set (the others keep the contract's frame)
+FRAME_FROM_MAPPING = ('/rig/accel', '/twin/accel', '/twin/mud_force', '/twin/contact_force')
 
 
 class ImportFailed(DrillTwinError):
@@ -194,19 +184,19 @@ def load_mapping(path: str | Path) -> dict[str, Any]:
     return dict(tree)
 
 
-def _factor(where: str, spec: Mapping[str, Any], quantity: str) -> float:
+def _factor(where: str, spec: Mapping[str, Any], kind: str) -> float:
     unit = spec.get('unit')
-    table = UNITS[quantity]
+    table = UNITS[kind]
     if unit is not None and not isinstance(unit, str):
         raise ImportFailed(f'{where}: unit {unit!r} must be a string; allowed for '
-                           f'{quantity}: {", ".join(table)}')
+                           f'{kind}: {", ".join(table)}')
     if unit is None:
-        raise ImportFailed(f'{where}: no unit given (allowed for {quantity}: '
+        raise ImportFailed(f'{where}: no unit given (allowed for {kind}: '
                            f'{", ".join(table)})')
     if unit not in table:
         other = [q for q, t in UNITS.items() if unit in t]
         hint = f' ({unit!r} is a {other[0]} unit)' if other else ''
-        raise ImportFailed(f'{where}: unit {unit!r} is not a {quantity} unit{hint}; '
+        raise ImportFailed(f'{where}: unit {unit!r} is not a {kind} unit{hint}; '
                            f'allowed: {", ".join(table)}')
     scale = spec.get('scale', 1.0)
     if not isinstance(scale, (int, float)) or isinstance(scale, bool) or \
@@ -225,7 +215,7 @@ def _time_ns(mapping: Mapping[str, Any], table: Table, n: int) -> np.ndarray:
             start = _dt.datetime(start.year, start.month, start.day)
         if start.tzinfo is None:
             start = start.replace(tzinfo=_dt.timezone.utc)
-        start_ns = int(start.timestamp()) * 1_000_000_000
+        start_ns = int(start.timestamp()) * NS_PER_S
     elif isinstance(start, (int, float)) and not isinstance(start, bool) \
             and math.isfinite(start):
         start_ns = int(start * 1e9)
@@ -294,7 +284,8 @@ def convert(table: Table, mapping: Mapping[str, Any]) -> dict[str, dict[str, np.
                 raise ImportFailed(f'{where}: expected {{column: NAME, unit: UNIT}}')
             values = table.get(spec['column'], where)
             used.append(str(spec['column']))
-            factor = _factor(where, spec, FIELDS[topic][name])
+            column = CONTRACT[topic].column(FIELDS[topic][name])
+            factor = _factor(where, spec, quantity(column.unit))
             if not np.all(np.isfinite(values)):
                 bad = int(np.nonzero(~np.isfinite(values))[0][0])
                 raise ImportFailed(f'{where}: column {spec["column"]!r} has a non-finite '
@@ -317,11 +308,6 @@ def convert(table: Table, mapping: Mapping[str, Any]) -> dict[str, dict[str, np.
         listing = ', '.join(f'{n}: {s}' for n, s in sizes.items())
         raise ImportFailed(f'{table.source}: columns have unequal lengths ({listing})')
     return out
-
-
-def _header(t_ns: int, frame: str) -> dict:
-    sec, nsec = split_ns(t_ns)
-    return {'stamp': {'sec': sec, 'nanosec': nsec}, 'frame_id': frame}
 
 
 def prepare(path: str | Path, mapping: Mapping[str, Any]
@@ -347,34 +333,21 @@ def import_file(path: str | Path, mapping: Mapping[str, Any], sink,
     topics = mapping['topics']
     for topic, fields in data.items():
         sink.add_channel(topic, TOPICS[topic])
-        frame = topics[topic].get('frame_id', STATOR_FRAME) if isinstance(
-            topics[topic], Mapping) else STATOR_FRAME
+        spec = topics[topic]
+        frame = spec.get('frame_id') if isinstance(spec, Mapping) and \
+            topic in FRAME_FROM_MAPPING else None
         if topic == '/drive/state' and 'position' not in fields and 'velocity' in fields:
             dt = np.diff(t_ns) * 1e-9
             w = fields['velocity']
             fields['position'] = np.concatenate([[0.0], np.cumsum(0.5 * (w[1:] + w[:-1]) * dt)])
-        for i in range(n):
-            ts = int(t_ns[i])
-            f = {k: float(v[i]) for k, v in fields.items()}
-            if topic in ('/rig/accel', '/twin/accel'):
-                msg = imu(ts, frame, f.get('x', 0.0), f.get('y', 0.0), 0.0)
-            elif topic in ('/rig/torque', '/twin/mud_force', '/twin/contact_force'):
-                msg = {'header': _header(ts, frame if topic != '/rig/torque' else 'shaft'),
-                       'wrench': {'force': {'x': f.get('x', 0.0), 'y': f.get('y', 0.0),
-                                            'z': 0.0},
-                                  'torque': {'x': 0.0, 'y': 0.0, 'z': f.get('z', 0.0)}}}
-            elif topic == '/drive/state':
-                msg = {'header': _header(ts, ''), 'name': [DRIVE_JOINT],
-                       'position': [f.get('position', 0.0)],
-                       'velocity': [f.get('velocity', 0.0)], 'effort': [f.get('effort', 0.0)]}
-            elif topic == '/drive/command':
-                msg = {'data': f['data']}
-            else:  # /rig/truth
-                msg = {'header': _header(ts, STATOR_FRAME), 'name': list(ROTOR_JOINTS),
-                       'position': [f.get('x', 0.0), f.get('y', 0.0), f.get('twist', 0.0)],
-                       'velocity': [f.get('vx', 0.0), f.get('vy', 0.0),
-                                    f.get('twist_rate', 0.0)],
-                       'effort': []}
-            sink.write(topic, msg, ts, ts)
+        # every importable field is written; one the mapping leaves out is 0
+        names = list(FIELDS[topic])
+        block = np.zeros((n, len(names)))
+        for k, name in enumerate(names):
+            if name in fields:
+                block[:, k] = fields[name]
+        encode = encoder(topic, [FIELDS[topic][name] for name in names], frame)
+        for ts, row in zip(t_ns.tolist(), block.tolist()):
+            sink.write(topic, encode(ts, row), ts, ts)
         counts[topic] = n
     return counts

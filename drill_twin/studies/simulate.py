@@ -2,7 +2,7 @@
 
 :func:`run_simulation` advances the model in blocks and hands every message to a sink
 (``sink.write(topic, msg_dict, log_time_ns, publish_time_ns)``), normally an
-:class:`~drill_twin.recording.mcap_io.McapRecorder`. Message dicts follow the ROS 2 field
+:class:`~drill_twin.recording.writer.McapRecorder`. Message dicts follow the ROS 2 field
 names of the standard types, so the recorder CDR-encodes them exactly as a live node's
 messages would be.
 
@@ -20,15 +20,16 @@ import numpy as np
 
 from drill_twin.config import Config
 from drill_twin.errors import ConfigError
-from drill_twin.contract import (DRIVE_JOINT, ROTOR_JOINTS, STATOR_FRAME, TOPICS, UNUSED_COVARIANCE,
-                       accel_covariance, split_ns)
+from drill_twin.contract import TOPICS, accel_covariance
+from drill_twin.contract.messages import encoder, model_block, model_columns
+from drill_twin.contract.stamps import seconds_to_ns
+from drill_twin.contract.units import NS_PER_S
 from drill_twin.model.rotor import Model, Outputs
 from drill_twin.model.profile import SpeedProfile
 from drill_twin.model.sensors import Accelerometer, StrainGauge
 
 SIM_TOPICS = ('/drive/command', '/drive/state', '/rig/accel', '/rig/torque', '/rig/truth',
               '/twin/mud_force', '/twin/contact_force')
-SHAFT_FRAME = 'shaft'
 
 
 class Sink(Protocol):
@@ -57,36 +58,6 @@ class SimulationResult:
         return (f'rotor (second half): mean radius {r.mean() * 1e3:.2f} mm, '
                 f'max {r.max() * 1e3:.2f} mm (clearance {clearance * 1e3:.1f} mm), '
                 f'in contact {100 * self.in_contact[half].mean():.0f} % of the time')
-
-
-def _header(t_ns: int, frame: str) -> dict:
-    sec, nsec = split_ns(t_ns)
-    return {'stamp': {'sec': sec, 'nanosec': nsec}, 'frame_id': frame}
-
-
-def _wrench(t_ns: int, frame: str, fx: float, fy: float, tz: float = 0.0) -> dict:
-    return {'header': _header(t_ns, frame),
-            'wrench': {'force': {'x': fx, 'y': fy, 'z': 0.0},
-                       'torque': {'x': 0.0, 'y': 0.0, 'z': tz}}}
-
-
-def rotor_joint_state(t_ns: int, x: float, y: float, twist: float, xd: float, yd: float,
-                      twist_rate: float, fx: float, fy: float, torque: float) -> dict:
-    """/rig/truth or /twin/state: positions, velocities and effort (contact force, torque)."""
-    return {'header': _header(t_ns, STATOR_FRAME), 'name': list(ROTOR_JOINTS),
-            'position': [x, y, twist], 'velocity': [xd, yd, twist_rate],
-            'effort': [fx, fy, torque]}
-
-
-def imu(t_ns: int, frame: str, ax: float, ay: float, variance: float) -> dict:
-    """Two-axis accelerometer reading as sensor_msgs/Imu."""
-    return {'header': _header(t_ns, frame),
-            'orientation': {'x': 0.0, 'y': 0.0, 'z': 0.0, 'w': 1.0},
-            'orientation_covariance': list(UNUSED_COVARIANCE),
-            'angular_velocity': {'x': 0.0, 'y': 0.0, 'z': 0.0},
-            'angular_velocity_covariance': list(UNUSED_COVARIANCE),
-            'linear_acceleration': {'x': ax, 'y': ay, 'z': 0.0},
-            'linear_acceleration_covariance': list(accel_covariance(variance))}
 
 
 def check_profile(cfg: Config, profile: SpeedProfile) -> None:
@@ -159,7 +130,7 @@ def run_simulation(cfg: Config, duration: float, sink: Sink, *,
         while cmd_times and cmd_times[0] < block_end_s:
             tc = cmd_times.pop(0)
             put('/drive/command', {'data': float(profile.at(tc))},
-                start_ns + int(round(tc * 1e9)))
+                start_ns + seconds_to_ns(tc))
         _emit_block(put, out, a, tq, t_ns, frame, accel.variance, done, drive_every)
         radius[done:done + n] = np.hypot(out.x, out.y)
         contact[done:done + n] = out.normal_force > 0
@@ -171,27 +142,26 @@ def run_simulation(cfg: Config, duration: float, sink: Sink, *,
 
 def _emit_block(put, out: Outputs, a: np.ndarray, tq: np.ndarray, t_ns: np.ndarray,
                 frame: str, variance: float, offset: int, drive_every: int) -> None:
-    cols = [out.x, out.y, out.twist, out.xdot, out.ydot, out.twist_rate, out.contact_fx,
-            out.contact_fy, out.shaft_torque, out.mud_fx, out.mud_fy, out.contact_torque,
-            out.phi, out.omega_d]
-    rows = np.column_stack(cols + [a[:, 0], a[:, 1], tq]).tolist()
-    for i, (x, y, th, xd, yd, thd, cfx, cfy, shaft, mfx, mfy, ctq, phi, wd, ax, ay, g) in \
-            enumerate(rows):
-        ts = int(t_ns[i])
+    """Write one block, the topics interleaved sample by sample (the file's order)."""
+    model = ('/rig/truth', '/twin/mud_force', '/twin/contact_force')
+    streams = [('/rig/accel', encoder('/rig/accel', ('ax', 'ay'), frame,
+                                      linear_acceleration_covariance=list(
+                                          accel_covariance(variance))), a),
+               ('/rig/torque', encoder('/rig/torque', ('tz',)), tq[:, None])]
+    streams += [(t, encoder(t, model_columns(t)), model_block(t, out)) for t in model]
+    streams = [(t, enc, block.tolist()) for t, enc, block in streams]
+    drive = encoder('/drive/state', model_columns('/drive/state'))
+    drive_rows = model_block('/drive/state', out).tolist()
+    for i, ts in enumerate(t_ns.tolist()):
         if (offset + i + 1) % drive_every == 0:
-            put('/drive/state', {'header': _header(ts, ''), 'name': [DRIVE_JOINT],
-                                 'position': [phi], 'velocity': [wd], 'effort': [shaft]}, ts)
-        put('/rig/accel', imu(ts, frame, ax, ay, variance), ts)
-        put('/rig/torque', _wrench(ts, SHAFT_FRAME, 0.0, 0.0, g), ts)
-        put('/rig/truth', rotor_joint_state(ts, x, y, th, xd, yd, thd, cfx, cfy, shaft), ts)
-        put('/twin/mud_force', _wrench(ts, STATOR_FRAME, mfx, mfy), ts)
-        put('/twin/contact_force', _wrench(ts, STATOR_FRAME, cfx, cfy, ctq), ts)
+            put('/drive/state', drive(ts, drive_rows[i]), ts)
+        for topic, enc, rows in streams:
+            put(topic, enc(ts, rows[i]), ts)
 
 
 def default_start_ns() -> int:
     """Fixed start stamp for reproducible files: 2018-12-28T00:00:00Z (the paper's date)."""
-    return 1545955200 * 1_000_000_000
+    return 1545955200 * NS_PER_S
 
 
-__all__ = ['run_simulation', 'SimulationResult', 'SIM_TOPICS', 'default_start_ns', 'imu',
-           'rotor_joint_state']
+__all__ = ['run_simulation', 'SimulationResult', 'SIM_TOPICS', 'default_start_ns']
