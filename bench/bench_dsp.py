@@ -1,48 +1,23 @@
-"""Cost of the DSP core against the 1 kHz DAQ's real-time budget.
+"""Cost of the DSP core against the 1 kHz DAQ's real-time budget (medians of repeats).
 
-Run: ``python bench/bench_dsp.py [--repeats N]``. Prints medians of N repeats.
-
-* Streaming low-pass (3rd-order Butterworth, 20 Hz, 3 channels) per time sample (all three
-  channels), fed one sample per call -- ``step()`` and ``process()`` on a one-row block --
-  and in blocks of 10, 100 and 1000 samples. "x real time" is the 1 ms budget of one
-  sample at 1 kHz divided by the cost, i.e. how many such streams one core could keep up
-  with (Python call overhead of a node callback not included).
-* Offline analysis of a 60 s record at 1 kHz: Welch PSD (defaults: 10 s Hann segments,
-  50 % overlap), acceleration integration, orbit metrics; "x real time" is 60 s divided
-  by the cost.
+Streaming low-pass (3rd order, 20 Hz, 3 channels) per sample and in blocks, and the
+offline analysis of a 60 s record (Welch PSD, integration, orbit metrics); "x real time"
+is the budget divided by the cost. Run: ``python bench/bench_dsp.py [--repeats N]``.
+Figures: ``bench/README.md``.
 """
-import argparse
-from pathlib import Path
-import statistics
-import sys
-import time
-
 import numpy as np
+
+from common import arg_parser, median_time
+from drill_twin.signals import dsp, orbit
 
 FS = 1000.0
 N_CH = 3
 
 
-def _median_time(fn, repeats):
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times)
-
-
 def main(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = arg_parser(__doc__)
     parser.add_argument('--repeats', type=int, default=7)
     args = parser.parse_args(argv)
-    try:
-        from drill_twin.signals import dsp
-        from drill_twin.signals import orbit
-    except ImportError:                                  # run from a plain checkout
-        sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-        from drill_twin.signals import dsp
-        from drill_twin.signals import orbit
 
     rng = np.random.default_rng(0)
     n = 6000
@@ -74,7 +49,7 @@ def main(argv=None):
              ('per sample: process(1 row)', run_process_1)]
     cases += [(f'blocks of {size}: process()', run_blocks(size)) for size in (10, 100, 1000)]
     for label, fn in cases:
-        ns = _median_time(fn, args.repeats) / n * 1e9
+        ns = median_time(fn, args.repeats) / n * 1e9
         print(f'{label:<28}{ns:>12.0f}{budget_ns / ns:>14.0f}')
 
     duration = 60.0
@@ -93,7 +68,7 @@ def main(argv=None):
         ('orbit_metrics', lambda: orbit.orbit_metrics(xo, yo, fs=FS)),
     ]
     for label, fn in offline:
-        s = _median_time(fn, args.repeats)
+        s = median_time(fn, args.repeats)
         print(f'{label:<28}{s * 1e3:>12.2f}{duration / s:>14.0f}')
 
 

@@ -1,26 +1,23 @@
-"""Benchmark: McapRecorder.write (dict -> CDR) vs write_raw (pre-serialised CDR).
+"""McapRecorder.write (dict -> CDR) vs write_raw (pre-serialised CDR), messages/s.
 
-Prints messages/s for JointState (the rotor state) and Imu (the accelerometer), the median of
-5 runs each, measured side by side in one process, and the ratio raw/dict. Each run writes
-N messages to a fresh zstd-compressed, indexed file (finish() included). A bare
-``mcap.writer.Writer.add_message`` loop on the same bytes is the baseline that shows the
-recorder's own per-message cost (checks, lock, flush clock).
-
-    python bench/bench_mcap_io.py [N]
+JointState and Imu, medians of 5 interleaved runs of N messages each to a fresh zstd,
+indexed file, the ratio raw/dict, and a bare ``mcap`` Writer loop on the same bytes as
+the baseline. Run: ``python bench/bench_mcap_io.py [N]``. Figures: ``bench/README.md``.
 """
 from __future__ import annotations
 
 import os
 import statistics
-import sys
 import tempfile
 import time
 
 from mcap.writer import Writer
 from mcap_ros2._dynamic import serialize_dynamic
 
+from common import arg_parser
 from drill_twin.contract import msgdefs
-from drill_twin.recording.mcap_io import McapRecorder, ns_to_stamp
+from drill_twin.contract.stamps import stamp_dict
+from drill_twin.recording.writer import McapRecorder
 
 T0 = 1_700_000_000_000_000_000
 RUNS = 5
@@ -28,7 +25,7 @@ RUNS = 5
 
 def joint_state(i: int) -> dict:
     """A /twin/state-like message."""
-    return {'header': {'stamp': ns_to_stamp(T0 + i * 1_000_000), 'frame_id': ''},
+    return {'header': {'stamp': stamp_dict(T0 + i * 1_000_000), 'frame_id': ''},
             'name': ['rotor_x', 'rotor_y', 'rotor_twist'],
             'position': [1e-3 * i, -2e-3 * i, 0.01], 'velocity': [0.1, -0.2, 0.0],
             'effort': []}
@@ -36,7 +33,7 @@ def joint_state(i: int) -> dict:
 
 def imu(i: int) -> dict:
     """A /rig/accel-like message."""
-    return {'header': {'stamp': ns_to_stamp(T0 + i * 1_000_000), 'frame_id': 'stator'},
+    return {'header': {'stamp': stamp_dict(T0 + i * 1_000_000), 'frame_id': 'stator'},
             'orientation_covariance': [-1.0] + [0.0] * 8,
             'angular_velocity_covariance': [-1.0] + [0.0] * 8,
             'linear_acceleration': {'x': 0.01 * i, 'y': -0.02 * i, 'z': 0.0},
@@ -73,7 +70,10 @@ def run_bare(path: str, type_name: str, blobs: list) -> float:
 
 def main() -> None:
     """Print the table."""
-    n = int(sys.argv[1]) if len(sys.argv) > 1 else 20_000
+    ap = arg_parser(__doc__)
+    ap.add_argument('n', type=int, nargs='?', default=20_000, metavar='N',
+                    help='messages per run (default 20000)')
+    n = ap.parse_args().n
     print(f'{n} messages per run, median of {RUNS} runs')
     print(f'{"type":<28} {"write msg/s":>12} {"write_raw msg/s":>16} {"raw/dict":>9} '
           f'{"bare mcap msg/s":>16}')

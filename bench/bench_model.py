@@ -1,32 +1,25 @@
 """Twin integrator speed and accuracy, side by side with scipy's solve_ivp (one run).
 
-For each case (50 / 100 rpm, rotor free / in stator contact) it prints:
-
-* model-seconds per wall-second of the fixed-step numba RK4 twin (median of repeats);
-* its accuracy: RMS rotor-position error against a tight reference (DOP853,
-  rtol 1e-11), in um, over a ``--window`` s run from the same state;
-* solve_ivp RK45 and LSODA on the same right-hand side (the compiled kernel, called
-  through a Python wrapper -- the fairest footing scipy can have), at the loosest
-  tolerance that is at least as accurate as the twin, and the speed ratio.
-
-Run: ``python bench/bench_model.py [--window 2] [--repeats 5]``.
+Per case (50 / 100 rpm, rotor free / in contact): the fixed-step numba RK4 twin's
+model-s per wall-s and RMS error against DOP853 at rtol 1e-11, and solve_ivp RK45 and
+LSODA at the loosest tolerance as accurate as the twin, as a wall-time ratio.
+Run: ``python bench/bench_model.py [--window 2] [--repeats 5] [--long 60]``.
+Figures: ``bench/README.md``.
 """
 from __future__ import annotations
 
-import argparse
-import math
 import statistics
 import time
 
 import numpy as np
 from scipy.integrate import solve_ivp
 
+from common import arg_parser
+from drill_twin.config import Config
+from drill_twin.contract.units import RPM
 from drill_twin.model import _numba_kernels as K
 from drill_twin.model import physics as P
-from drill_twin.config import Config
 from drill_twin.model.rotor import Model
-
-RPM = math.pi / 30
 
 
 def _settled_state(cfg: Config, omega: float, settle_s: float) -> np.ndarray:
@@ -77,7 +70,7 @@ def _ivp(cfg, s0, omega, window, method, rtol, atol, fs=1000.0, numpy_rhs=False)
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = arg_parser(__doc__)
     ap.add_argument('--window', type=float, default=2.0, help='compared run length, s')
     ap.add_argument('--repeats', type=int, default=5)
     ap.add_argument('--long', type=float, default=60.0, help='twin speed run length, s')

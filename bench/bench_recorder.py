@@ -1,27 +1,12 @@
 """Recorder throughput per executor: published vs recorded per topic, CPU (one run each).
 
-Load: the live lab's streams -- 7 topics at ``--rate`` (1 kHz: /rig/accel, /rig/torque,
-/rig/truth, /twin/state, /twin/accel, /twin/mud_force, /twin/contact_force) plus
-/drive/state at rate/10, realistic types and sizes (Imu, WrenchStamped, JointState with
-three joints), RELIABLE / KEEP_LAST 500 like the lab nodes; ``--all-fast`` puts
-/drive/state at full rate too (8 x rate). Publishing is batched every 10 ms (as the rig
-publishes its sample blocks), catching up on time so the mean rate is exact.
-
-Two set-ups per executor (``events`` = rclpy.experimental.EventsExecutor, ``single``,
-``multi``):
-
-* ``separate``: the ``recorder`` executable (``python -m drill_twin.nodes.recorder
-  --executor X``) in its own process, the publisher in another; the recorder's CPU is
-  read from /proc (psutil) over the publishing window.
-* ``same``: publisher node and RecorderNode composed in this process, one executor; CPU
-  is this process's (publisher included).
-
-Printed: messages/s offered, published and recorded per topic and the loss, the
-recorder's CPU in CPU-s per wall-s. The file is read back with the core reader, so
-"recorded" means written, indexed and readable.
-
+The live lab's streams (7 topics at ``--rate`` plus /drive/state at rate/10, or all at
+full rate with ``--all-fast``), published in 10 ms batches to the recorder, either in its
+own process (``separate``) or composed with the publisher (``same``); per executor the
+messages/s published, recorded and lost, and the recorder's CPU-s per wall-s.
 Run: ``python bench/bench_recorder.py [--duration 10] [--rate 1000]
 [--executors events,single,multi] [--modes separate,same] [--all-fast]``.
+Figures: ``bench/README.md``.
 """
 from __future__ import annotations
 
@@ -34,23 +19,13 @@ import sys
 import tempfile
 import time
 
-STREAMS = {  # topic -> (module:type, rate factor)
-    '/rig/accel': ('sensor_msgs.msg:Imu', 1.0),
-    '/rig/torque': ('geometry_msgs.msg:WrenchStamped', 1.0),
-    '/rig/truth': ('sensor_msgs.msg:JointState', 1.0),
-    '/twin/state': ('sensor_msgs.msg:JointState', 1.0),
-    '/twin/accel': ('sensor_msgs.msg:Imu', 1.0),
-    '/twin/mud_force': ('geometry_msgs.msg:WrenchStamped', 1.0),
-    '/twin/contact_force': ('geometry_msgs.msg:WrenchStamped', 1.0),
-    '/drive/state': ('sensor_msgs.msg:JointState', 0.1),
-}
+from common import arg_parser, forget, isolate_ros, msg_class, popen
+from drill_twin.contract import TOPICS
+
+#: topic -> (type, rate factor): every contract topic the lab publishes
+STREAMS = {t: (name, 0.1 if t == '/drive/state' else 1.0)
+           for t, name in TOPICS.items() if t != '/drive/command'}
 TICK_S = 0.01
-
-
-def _type(spec: str):
-    import importlib
-    mod, name = spec.split(':')
-    return getattr(importlib.import_module(mod), name)
 
 
 def _message(cls):
@@ -79,9 +54,9 @@ class Publisher:
         qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=500,
                          reliability=ReliabilityPolicy.RELIABLE)
         self.rates = {t: rate * (1.0 if all_fast else f) for t, (_, f) in STREAMS.items()}
-        self.pubs = {t: node.create_publisher(_type(spec), t, qos)
+        self.pubs = {t: node.create_publisher(msg_class(spec), t, qos)
                      for t, (spec, _) in STREAMS.items()}
-        self.msgs = {t: _message(_type(spec)) for t, (spec, _) in STREAMS.items()}
+        self.msgs = {t: _message(msg_class(spec)) for t, (spec, _) in STREAMS.items()}
         self.sent = dict.fromkeys(STREAMS, 0)
         self.t0 = None
 
@@ -132,12 +107,12 @@ def publisher_child(rate: float, duration: float, all_fast: bool) -> None:
 def run_separate(kind: str, args, path: str) -> dict:
     import psutil
     topics = '[' + ','.join(STREAMS) + ']'
-    rec = subprocess.Popen(
+    rec = popen(
         [sys.executable, '-m', 'drill_twin.nodes.recorder', '--executor', kind,
          '--ros-args', '-p', f'output:={path}', '-p', f'topics:={topics}',
          '-p', 'discovery_period:=0.2', '--log-level', 'warn'],
         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-    pub = subprocess.Popen(
+    pub = popen(
         [sys.executable, __file__, '--child-publisher', '--rate', str(args.rate),
          '--duration', str(args.duration)] + (['--all-fast'] if args.all_fast else []),
         stdout=subprocess.PIPE, text=True)
@@ -160,6 +135,8 @@ def run_separate(kind: str, args, path: str) -> dict:
         rec.kill()
         _, err = rec.communicate()
         print(f'  recorder did not stop on SIGINT: {err[-300:]}')
+    forget(rec)
+    forget(pub)
     return {'sent': sent or {}, 'cpu': cpu}
 
 
@@ -168,7 +145,7 @@ def run_same(kind: str, args, path: str) -> dict:
     from rclpy.node import Node
     from rclpy.parameter import Parameter
 
-    from drill_twin.nodes.runtime import make_executor
+    from drill_twin.nodes.runtime import make_executor, spin_until
     from drill_twin.nodes.recorder import RecorderNode
     ctx = rclpy.Context()
     rclpy.init(context=ctx, args=['bench', '--ros-args', '--log-level', 'warn'])
@@ -179,19 +156,13 @@ def run_same(kind: str, args, path: str) -> dict:
     ex = make_executor(kind, context=ctx)
     ex.add_node(node)
     ex.add_node(rec)
-    deadline = time.monotonic() + 10
-    while not pub.matched() and time.monotonic() < deadline:
-        ex.spin_once(timeout_sec=0.05)
+    spin_until(ex, pub.matched, timeout=10.0, slice_s=0.05)
     timer = node.create_timer(TICK_S, pub.tick)
     cpu0, t0 = time.process_time(), time.monotonic()
-    t_end = t0 + args.duration
-    while time.monotonic() < t_end:
-        ex.spin_once(timeout_sec=0.05)
+    spin_until(ex, timeout=args.duration, slice_s=0.05)
     node.destroy_timer(timer)
     cpu = (time.process_time() - cpu0) / (time.monotonic() - t0)
-    t_drain = time.monotonic() + 2.0
-    while time.monotonic() < t_drain:
-        ex.spin_once(timeout_sec=0.05)
+    spin_until(ex, timeout=2.0, slice_s=0.05)   # drain
     rec.close()
     ex.shutdown()
     rec.destroy_node()
@@ -201,7 +172,7 @@ def run_same(kind: str, args, path: str) -> dict:
 
 
 def report(kind: str, mode: str, result: dict, path: str, duration: float) -> None:
-    from drill_twin.recording.mcap_io import summary
+    from drill_twin.recording.summary import summary
     info = summary(path)
     recorded = {t: v['count'] for t, v in info['topics'].items()}
     sent = result['sent']
@@ -219,7 +190,7 @@ def report(kind: str, mode: str, result: dict, path: str, duration: float) -> No
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split('\n')[0])
+    ap = arg_parser(__doc__)
     ap.add_argument('--duration', type=float, default=10.0)
     ap.add_argument('--rate', type=float, default=1000.0)
     ap.add_argument('--executors', default='events,single,multi')
@@ -227,8 +198,7 @@ def main() -> None:
     ap.add_argument('--all-fast', action='store_true')
     ap.add_argument('--child-publisher', action='store_true', help=argparse.SUPPRESS)
     args = ap.parse_args()
-    os.environ.setdefault('ROS_DOMAIN_ID', str(101 + os.getpid() % 100))
-    os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+    isolate_ros(101, 100)
     if args.child_publisher:
         publisher_child(args.rate, args.duration, args.all_fast)
         return

@@ -1,25 +1,24 @@
 """Sweep throughput: cases per minute for 60 s cases, serial vs a Dask local cluster.
 
-A 100-case study (10 speeds x mud on/off x 5 friction coefficients), each case 60 s of
-model time from rest with the first 30 s dropped, run serially and on a local Dask cluster
-of one process per core (fresh output tables each time, so nothing is reused). Prints
-cases/minute for both, the speed-up, and whether the two tables agree (they must: the
-model is deterministic). Run: ``python bench/bench_sweep.py [--workers N]``.
+A 100-case study (10 speeds x mud on/off x 5 friction values), run serially, on a new and
+on a running local cluster; prints cases/min, the speed-ups and whether the tables agree
+(they must: the model is deterministic). Run: ``python bench/bench_sweep.py [--workers N]``.
+Figures: ``bench/README.md``.
 """
 from __future__ import annotations
 
-import argparse
 import os
 import tempfile
 import time
 from pathlib import Path
 
+from common import arg_parser
 from drill_twin.config import Config
 from drill_twin.studies.sweep import SweepSettings, expand_grid, run_sweep
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = arg_parser(__doc__)
     ap.add_argument('--workers', type=int, default=os.cpu_count())
     args = ap.parse_args()
     keys, cases = expand_grid(['speed_rpm=20:150:10', 'mud.enabled=true,false',
