@@ -7,11 +7,11 @@ rotor:
   inertia: 0.00288                  # rotor polar moment of inertia J [kg*m^2] (0, inf) -- gap: 1/2 m_r R^2 of a solid disk (0.5*0.9*0.08^2)
 unbalance:
   mass: 0.068                       # unbalance mass m [kg] [0, inf) -- paper Table I
-  radius: 0.05                      # unbalance radius e (must be < rotor radius) [m] [0, inf) -- gap: a bolt-on mass near the disk rim; see README
+  radius: 0.05                      # unbalance radius e (must be < rotor radius) [m] [0, inf) -- gap: a bolt-on mass near the disk rim; see docs/design.md
 stator:
   diameter: 0.19                    # stator (borehole) diameter D_s [m] (0, inf) -- paper Table I
 shaft:
-  lateral_stiffness: 9.0            # lateral stiffness k_l at the disk [N/m] (0, inf) -- gap: 3EI/L^3 of a 2 m, 9.2 mm aluminium cantilever; puts the mud-whirl threshold at 78 rpm (README)
+  lateral_stiffness: 9.0            # lateral stiffness k_l at the disk [N/m] (0, inf) -- gap: 3EI/L^3 of a 2 m, 9.2 mm aluminium cantilever; puts the mud-whirl threshold at 78 rpm (docs/design.md)
   lateral_damping: 0.1              # lateral viscous damping c_l [N*s/m] [0, inf) -- gap: 1.7 % of critical for the dry rotor (shaft, chuck and joints)
   torsional_stiffness: 1.0          # torsional stiffness K [N*m/rad] (0, inf) -- paper Table I
   torsional_damping: 0.000183       # torsional damping C [N*m*s/rad] [0, inf) -- paper Table I
@@ -19,7 +19,7 @@ contact:
   stiffness: 1000000.0              # contact stiffness k_s [N/m] (0, inf) -- gap: literature value for metal-on-metal rotor rub
   damping: 100.0                    # contact damping c_s [N*s/m] [0, inf) -- gap: ~3 % of critical for k_s on the rotor mass
   friction: 0.3                     # Coulomb friction coefficient mu [-] [0, 2] -- gap: 0.25-0.4 for steel/aluminium in water-base mud
-  slip_velocity: 0.05               # friction regularisation: sgn(v) ~ tanh(v / slip_velocity) [m/s] (0, inf) -- numerics: small against R*Omega = 0.42 m/s at 50 rpm; bounds the friction stiffness (README, Numerics)
+  slip_velocity: 0.05               # friction regularisation: sgn(v) ~ tanh(v / slip_velocity) [m/s] (0, inf) -- numerics: small against R*Omega = 0.42 m/s at 50 rpm; bounds the friction stiffness (docs/design.md, Numerics)
 mud:
   enabled: true                     # mud in the annulus (false: dry annulus) [bool] (-inf, inf) -- paper (with and without mud)
   added_mass: 1.2                   # mud added (hydrodynamic) mass m_f [kg] [0, inf) -- paper Table I
@@ -38,11 +38,11 @@ initial:
   x: 0.001                          # initial rotor x [m] [-1, 1] -- choice
   y: 0.0                            # initial rotor y [m] [-1, 1] -- choice
 solver:
-  dt: 0.0005                        # largest RK4 step (stability: |lambda|*dt < 2.8 for every mode) [s] (0, 0.002] -- numerics: dry contact mode 1016 rad/s -> 0.51; see README
+  dt: 0.0005                        # largest RK4 step (stability: |lambda|*dt < 2.8 for every mode) [s] (0, 0.002] -- numerics: dry contact mode 1016 rad/s -> 0.51; docs/design.md
 sensors:
   rate: 1000.0                      # DAQ sample rate [Hz] [1, 20000] -- choice: lab DAQ default
   seed: 0                           # noise seed (same seed, same data) [-] [0, 9.22337e+18] -- choice
-  accel_frame: stator               # accelerometer frame [-] one of 'stator', 'chuck' -- DESIGN section 4
+  accel_frame: stator               # accelerometer frame [-] one of 'stator', 'chuck' -- docs/design.md, Interface contract
   accel_noise: 0.02                 # accelerometer white-noise std [m/s^2] [0, inf) -- choice: MEMS accelerometer, ~0.6 mg rms at 1 kHz
   accel_bias: 0.0                   # accelerometer bias (both axes) [m/s^2] [-10, 10] -- choice
   accel_resolution: 0.0             # accelerometer quantisation step (0: none) [m/s^2] [0, inf) -- choice

@@ -1,4 +1,4 @@
-"""The configuration contract (DESIGN.md section 3): one source of truth for every parameter.
+"""The configuration contract (docs/design.md, "Parameters"): every parameter in one place.
 
 Parameters are grouped in frozen dataclasses whose field names are the public keys
 (``rotor.diameter`` is ``Config.rotor.diameter``). Each field carries its unit, allowed
@@ -128,7 +128,7 @@ class Unbalance(_Section):
     _name = 'unbalance'
     mass: float = param_field(0.068, 'kg', 0.0, desc='unbalance mass m', source='paper Table I')
     radius: float = param_field(0.05, 'm', 0.0, desc='unbalance radius e (must be < rotor radius)',
-                       source='gap: a bolt-on mass near the disk rim; see README')
+                       source='gap: a bolt-on mass near the disk rim; see docs/design.md')
 
 
 @dataclass(frozen=True)
@@ -148,7 +148,7 @@ class Shaft(_Section):
     lateral_stiffness: float = param_field(9.0, 'N/m', 0.0, lo_open=True,
                                   desc='lateral stiffness k_l at the disk',
                                   source='gap: 3EI/L^3 of a 2 m, 9.2 mm aluminium cantilever; '
-                                  'puts the mud-whirl threshold at 78 rpm (README)')
+                                  'puts the mud-whirl threshold at 78 rpm (docs/design.md)')
     lateral_damping: float = param_field(0.1, 'N*s/m', 0.0, desc='lateral viscous damping c_l',
                                 source='gap: 1.7 % of critical for the dry rotor (shaft, '
                                 'chuck and joints)')
@@ -172,7 +172,7 @@ class Contact(_Section):
     slip_velocity: float = param_field(0.05, 'm/s', 0.0, lo_open=True,
                               desc='friction regularisation: sgn(v) ~ tanh(v / slip_velocity)',
                               source='numerics: small against R*Omega = 0.42 m/s at 50 rpm; '
-                              'bounds the friction stiffness (README, Numerics)')
+                              'bounds the friction stiffness (docs/design.md, Numerics)')
 
 
 @dataclass(frozen=True)
@@ -234,7 +234,7 @@ class Solver(_Section):
     _name = 'solver'
     dt: float = param_field(5.0e-4, 's', 0.0, 2.0e-3, lo_open=True,
                    desc='largest RK4 step (stability: |lambda|*dt < 2.8 for every mode)',
-                   source='numerics: dry contact mode 1016 rad/s -> 0.51; see README')
+                   source='numerics: dry contact mode 1016 rad/s -> 0.51; docs/design.md')
 
 
 @dataclass(frozen=True)
@@ -246,7 +246,8 @@ class Sensors(_Section):
                      source='choice: lab DAQ default')
     seed: int = param_field(0, '-', 0, 2**63 - 1, desc='noise seed (same seed, same data)',
                    source='choice')
-    accel_frame: str = param_field('stator', '-', desc='accelerometer frame', source='DESIGN section 4',
+    accel_frame: str = param_field('stator', '-', desc='accelerometer frame',
+                          source='docs/design.md, Interface contract',
                           choices=('stator', 'chuck'))
     accel_noise: float = param_field(0.02, 'm/s^2', 0.0, desc='accelerometer white-noise std',
                             source='choice: MEMS accelerometer, ~0.6 mg rms at 1 kHz')

@@ -22,7 +22,7 @@ def paper_cases():
             for rpm in (50, 100)}
 
 
-# -- the paper's findings (DESIGN.md section 6) on the shipped configuration ------------------
+# -- the paper's findings (docs/design.md, "What the paper reports") on the shipped config ---
 def test_mud_forces_much_larger_at_100_than_at_50_rpm(paper_cases):
     assert paper_cases[100]['mud_force_rms_n'] > 20 * paper_cases[50]['mud_force_rms_n']
 

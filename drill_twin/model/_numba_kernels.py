@@ -1,7 +1,7 @@
 """Compiled kernels of the Jeffcott model (private; use :mod:`drill_twin.model.rotor`).
 
 float64 arrays, scalar loop bounds, no Python objects, ``cache=True``,
-``fastmath=False`` (bit-for-bit repeatable runs matter more than the last 10 %).
+``fastmath=False`` (runs repeat bit for bit).
 The mass-matrix equation is solved exactly by eliminating x'' and y'' (a Schur
 complement on the beta row): the same solution ``numpy.linalg.solve`` gives on the full
 3x3 matrix, which the NumPy reference in :mod:`drill_twin.model.physics` uses; a test

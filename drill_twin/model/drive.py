@@ -5,7 +5,7 @@ whether the motor is real or virtual: enable/disable, a latched emergency stop, 
 of bad commands, a speed limit, an acceleration ramp on the setpoint and a command
 watchdog. It hands the ramped setpoint to a *motor backend* and reads back the motor
 angle and speed. :class:`VirtualMotor` is the backend used by the lab: a first-order
-velocity loop (DESIGN.md section 2, "Servo drive"). A real hardware backend would send
+velocity loop (docs/design.md, "Servo drive"). A real hardware backend would send
 the setpoint to the drive and return its encoder readings instead.
 
 :class:`DriveTrack` is the other side: the rig and the twin both receive the drive's

@@ -1,4 +1,4 @@
-"""Modified Jeffcott rotor (DESIGN.md section 2): parameter packing and the NumPy reference.
+"""Modified Jeffcott rotor (docs/design.md, "The model"): parameters and the NumPy reference.
 
 State vector ``s`` (8 floats, SI units)::
 
@@ -12,16 +12,16 @@ This module holds the plain-NumPy right-hand side (:func:`rhs_reference`), writt
 clarity and solved with ``numpy.linalg.solve`` on the full 3x3 mass matrix. The compiled
 kernels in :mod:`drill_twin.model._numba_kernels` must agree with it (tested).
 
-Departures from the paper (DESIGN.md is the corrected reading):
+Departures from the paper (docs/design.md, "Departures from the paper"):
 
 * eq. 7 prints the friction condition reversed ("r <= delta"); friction acts only in
   contact, r > delta, like the normal force;
 * the paper drops the friction torque; here T_c = R F_t loads the torsional DOF;
 * sgn(v_rel) is regularised as tanh(v_rel / v_s) with ``contact.slip_velocity`` = v_s.
   tanh is smooth (RK4 needs a Lipschitz right-hand side) and its slope at zero,
-  mu N / v_s, bounds the stiffness the friction adds (see README, "Numerics");
+  mu N / v_s, bounds the stiffness the friction adds (docs/design.md, "Numerics");
 * the mud force uses the rotor spin beta-dot as Omega (equal to the drive speed in
-  steady state), with the stationary-frame signs of DESIGN.md.
+  steady state), in the stationary frame, acting on the rotor (m_f z'' as added mass).
 """
 from __future__ import annotations
 

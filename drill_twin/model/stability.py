@@ -9,8 +9,8 @@ equations with the Muszynska mud force are
 
 The cross-coupled stiffness lam*Omega*D feeds the forward whirl mode; it goes unstable
 when lam*Omega exceeds sqrt(k / (M_l a^2 - 2 m_f a + m_f)), a = D / (c_l + D) (set
-s = i w in the complex form). This is the oil-whirl mechanism behind the paper's change
-of regime between 50 and 100 rpm.
+s = i w in the complex form): the oil-whirl mechanism behind the paper's change of regime
+between 50 and 100 rpm (docs/design.md, "Linear stability").
 """
 from __future__ import annotations
 
