@@ -1,4 +1,4 @@
-"""What the bench scripts share: import path, arguments, timing, ROS isolation, children, spin.
+"""What the bench scripts share: import path, arguments, timing, ROS isolation, children.
 
 Importing this module makes ``drill_twin`` importable from this checkout when the package
 is not installed. Figures and how to run each script: ``bench/README.md``.
@@ -9,7 +9,6 @@ import argparse
 import atexit
 import importlib
 import importlib.util
-import math
 import os
 from pathlib import Path
 import signal
@@ -61,25 +60,6 @@ def msg_class(type_name: str) -> Any:
     """``pkg/msg/Type`` -> the generated Python message class."""
     pkg, kind, name = type_name.split('/')
     return getattr(importlib.import_module(f'{pkg}.{kind}'), name)
-
-
-def spin_until(executor: Any, done: Callable[[], bool], timeout: float = math.inf,
-               slice_s: float = 0.2) -> bool:
-    """Spin ``executor`` in bounded slices until ``done()`` or ``timeout`` s; ``done()``."""
-    from rclpy.task import Future
-    never = Future()
-    deadline = time.monotonic() + timeout
-    while not done():
-        left = deadline - time.monotonic()
-        if left <= 0:
-            return False
-        executor.spin_until_future_complete(never, timeout_sec=min(slice_s, left))
-    return True
-
-
-def spin_for(executor: Any, seconds: float, slice_s: float = 0.2) -> None:
-    """Spin ``executor`` for ``seconds`` s in bounded slices."""
-    spin_until(executor, lambda: False, seconds, slice_s)
 
 
 def wait_until(pred: Callable[[], bool], timeout: float, poll: float = 0.05) -> bool:
