@@ -1,7 +1,7 @@
-"""``drill-twin analyze`` and :mod:`drill_twin.analysis.report`: the paper's findings from a recording.
+"""``drill-twin analyze`` and :mod:`drill_twin.analysis`: the paper's findings from a recording.
 
 The recordings are 20 s ``simulate`` runs at the paper's two speeds, made once per module.
-What must come out (DESIGN.md section 6, README "The model"):
+What must come out (docs/design.md, "What the paper reports"):
 
 * 50 rpm: the displacement spectrum peaks at the drive frequency 0.833 Hz; the response
   is mostly synchronous; forward whirl well inside the 15 mm clearance, no contact.
@@ -26,9 +26,12 @@ from drill_twin.cli.main import main
 from drill_twin.signals import dsp
 from drill_twin.recording.dataset import DatasetWarning, load_recording
 from drill_twin.errors import AnalysisError
-from drill_twin.recording.mcap_io import iter_messages, McapRecorder
+from drill_twin.recording.reader import iter_messages
+from drill_twin.recording.writer import McapRecorder
 from drill_twin.signals.orbit import orbit_metrics
-from drill_twin.analysis.report import AnalysisSettings, analyze, process, write_report
+from drill_twin.analysis.offline import analyze, process
+from drill_twin.analysis.report import write_report
+from drill_twin.analysis.run import AnalysisSettings
 
 PNG_MAGIC = b'\x89PNG\r\n\x1a\n'
 FIGURES = ('orbit', 'time_histories', 'forces', 'psd')
@@ -194,7 +197,7 @@ def test_integrated_displacement_agrees_with_truth(analysed):
         return fft.idct(fft.dct(v, type=2, norm='ortho') * gain, type=2, norm='ortho')
 
     ref = orbit_metrics(highpass(sx.y)[sx.span], highpass(sy.y)[sy.span], fs=fs)
-    assert oi['mean_radius_m'] == pytest.approx(ref['mean_radius_m'], rel=0.01)
+    assert oi['mean_radius_m'] == pytest.approx(ref.mean_radius_m, rel=0.01)
     assert o['mean_radius_m'] > 0
     ix = run.series['disp_int_x'].ys
     rms_err = math.sqrt(np.mean((ix - highpass(sx.y)[sx.span]) ** 2))
@@ -215,11 +218,13 @@ def test_compare_lays_two_runs_side_by_side(sims, analysed, tmp_path, capsys):
     assert rows['orbit.whirl_direction']['values'] == ['forward', 'backward']
     report = (tmp_path / 'cmp' / 'report.md').read_text()
     assert '| quantity | unit | r50.mcap (50 rpm) | r100.mcap (100 rpm) | ratio |' in report
-    single_w, _ = _check_png(analysed[50][2] / 'orbit.png')
     for key in FIGURES:
-        w, _ = _check_png(tmp_path / 'cmp' / f'{key}.png')
-        if key in ('orbit', 'psd', 'time_histories'):
-            assert w > 1.5 * single_w or key != 'orbit'     # one panel per run
+        w, h = _check_png(tmp_path / 'cmp' / f'{key}.png')
+        single_w, single_h = _check_png(analysed[50][2] / f'{key}.png')
+        if key == 'forces':     # runs overlaid, plus a log-scale panel
+            assert w == single_w and h > 1.2 * single_h, (w, h, single_w, single_h)
+        else:                   # one column of panels per run
+            assert w > 1.5 * single_w, (key, w, single_w)
 
 
 def test_window_and_skip_options(sims, tmp_path, capsys):

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from scipy import signal
 
-from drill_twin.signals import dsp
+from drill_twin.signals import dsp, spectra
 from drill_twin.errors import AnalysisError
 
 FS = 1000.0
@@ -31,8 +31,9 @@ def _t(duration, fs=FS):
 
 # ------------------------------------------------------------------ core stays ROS-free
 
-def test_dsp_module_imports_no_ros():
-    tree = ast.parse(Path(dsp.__file__).read_text())
+@pytest.mark.parametrize('module', [dsp, spectra])
+def test_dsp_module_imports_no_ros(module):
+    tree = ast.parse(Path(module.__file__).read_text())
     names = [a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names]
     names += [n.module or '' for n in ast.walk(tree) if isinstance(n, ast.ImportFrom)]
     bad = [m for m in names if m.split('.')[0] == 'rclpy' or m.split('.')[0].endswith('_msgs')]
@@ -157,7 +158,7 @@ def test_streaming_passes_band_and_attenuates_out_of_band():
     t = _t(10)
     y = dsp.StreamingLowpass(FS).process(np.sin(2 * np.pi * 0.83 * t)
                                          + np.sin(2 * np.pi * 160 * t))
-    f, p = dsp.psd(y[2000:], FS, nperseg=8000)
+    f, p = spectra.psd(y[2000:], FS, nperseg=8000)
     g = np.sqrt(p[np.argmin(abs(f - 160))] / p[np.argmin(abs(f - 0.83))])
     assert g == pytest.approx(_gain(dsp.design_lowpass(FS), 160)[0], rel=0.2)
 
@@ -206,9 +207,9 @@ def test_zero_phase_rejects_short_or_bad_records():
 def test_psd_defaults_give_0p1_hz_bins_and_parseval_for_noise_plus_tone():
     t = _t(60)
     x = 0.7 * RNG.standard_normal(t.size) + 2.0 * np.sin(2 * np.pi * 0.83 * t) + 5.0
-    f, p = dsp.psd(x, FS)
+    f, p = spectra.psd(x, FS)
     df = f[1] - f[0]
-    assert df == pytest.approx(dsp.PSD_RESOLUTION_HZ)
+    assert df == pytest.approx(spectra.PSD_RESOLUTION_HZ)
     assert f[-1] == pytest.approx(FS / 2)
     # Integral of the one-sided density = variance. 60 s of noise: the estimate's own
     # scatter is ~1 %, hence 3 %.
@@ -218,27 +219,27 @@ def test_psd_defaults_give_0p1_hz_bins_and_parseval_for_noise_plus_tone():
 @pytest.mark.parametrize('n', [60000, 25000, 4000, 300])
 def test_psd_parseval_for_a_tone_at_any_record_length(n):
     x = np.sin(2 * np.pi * 7.3 * np.arange(n) / FS + 0.4)
-    f, p = dsp.psd(x, FS)
+    f, p = spectra.psd(x, FS)
     # Short records fall back to one periodogram of the whole record.
-    assert f[1] == pytest.approx(max(dsp.PSD_RESOLUTION_HZ, FS / n))
+    assert f[1] == pytest.approx(max(spectra.PSD_RESOLUTION_HZ, FS / n))
     assert np.sum(p) * (f[1] - f[0]) == pytest.approx(0.5, rel=0.03)
 
 
 def test_psd_multichannel_matches_per_channel():
     x = RNG.standard_normal((5000, 3))
-    f, p = dsp.psd(x, FS, nperseg=1000)
+    f, p = spectra.psd(x, FS, nperseg=1000)
     assert p.shape == (f.size, 3)
-    np.testing.assert_allclose(p[:, 1], dsp.psd(x[:, 1], FS, nperseg=1000)[1])
+    np.testing.assert_allclose(p[:, 1], spectra.psd(x[:, 1], FS, nperseg=1000)[1])
 
 
 @pytest.mark.parametrize('f0', [0.83, 1.67, 3.37, 12.345])
 def test_sine_peaks_at_its_frequency(f0):
     t = _t(60)
     x = np.sin(2 * np.pi * f0 * t + 1.0) + 0.05 * RNG.standard_normal(t.size)
-    f, p = dsp.psd(x, FS)
+    f, p = spectra.psd(x, FS)
     df = f[1] - f[0]
     assert abs(f[np.argmax(p)] - f0) <= df / 2
-    (fp, pp), = dsp.find_peaks_spectrum(f, p, n=1)
+    (fp, pp), = spectra.find_peaks_spectrum(f, p, n=1)
     assert abs(fp - f0) <= 0.1 * df                  # interpolation: better than a bin
     assert pp >= p.max()
 
@@ -247,44 +248,44 @@ def test_find_peaks_returns_strongest_first_above_min_freq():
     t = _t(60)
     x = (1.0 * np.sin(2 * np.pi * 0.83 * t) + 0.5 * np.sin(2 * np.pi * 2.49 * t)
          + 0.25 * np.sin(2 * np.pi * 9.1 * t) + 3.0 * np.sin(2 * np.pi * 0.05 * t))
-    f, p = dsp.psd(x, FS)
-    peaks = dsp.find_peaks_spectrum(f, p, n=3, min_freq=0.5)
+    f, p = spectra.psd(x, FS)
+    peaks = spectra.find_peaks_spectrum(f, p, n=3, min_freq=0.5)
     freqs = [round(fr, 1) for fr, _ in peaks]
     assert freqs == [0.8, 2.5, 9.1]
     powers = [pw for _, pw in peaks]
     assert powers == sorted(powers, reverse=True)
-    assert len(dsp.find_peaks_spectrum(f, p, n=50, min_freq=0.5)) <= 50
-    assert dsp.find_peaks_spectrum(f, np.ones_like(f)) == []
+    assert len(spectra.find_peaks_spectrum(f, p, n=50, min_freq=0.5)) <= 50
+    assert spectra.find_peaks_spectrum(f, np.ones_like(f)) == []
 
 
 def test_psd_rejects_bad_input():
     with pytest.raises(AnalysisError, match='empty'):
-        dsp.psd(np.array([]), FS)
+        spectra.psd(np.array([]), FS)
     with pytest.raises(AnalysisError, match='non-finite.*first at index 7'):
-        dsp.psd(np.r_[np.zeros(7), np.nan, np.zeros(100)], FS)
+        spectra.psd(np.r_[np.zeros(7), np.nan, np.zeros(100)], FS)
     with pytest.raises(AnalysisError, match='at least 16'):
-        dsp.psd(np.ones(10), FS)
+        spectra.psd(np.ones(10), FS)
     with pytest.raises(AnalysisError, match='nperseg'):
-        dsp.psd(np.ones(100), FS, nperseg=200)
+        spectra.psd(np.ones(100), FS, nperseg=200)
     with pytest.raises(AnalysisError, match='noverlap'):
-        dsp.psd(np.ones(100), FS, nperseg=50, noverlap=50)
+        spectra.psd(np.ones(100), FS, nperseg=50, noverlap=50)
     with pytest.raises(AnalysisError, match='real-valued'):
-        dsp.psd(np.ones(100, complex), FS)
+        spectra.psd(np.ones(100, complex), FS)
     with pytest.raises(AnalysisError, match='fs'):
-        dsp.psd(np.ones(100), -1.0)
+        spectra.psd(np.ones(100), -1.0)
 
 
 def test_spectrogram_tracks_a_speed_ramp():
     t = _t(40)
     f_inst = 0.83 + (1.67 - 0.83) * t / t[-1]          # 50 -> 100 rpm
     x = np.sin(2 * np.pi * np.cumsum(f_inst) / FS)
-    f, tt, s = dsp.spectrogram(x, FS)
-    assert f[1] == pytest.approx(1 / dsp.SPECTROGRAM_SEGMENT_S)
+    f, tt, s = spectra.spectrogram(x, FS)
+    assert f[1] == pytest.approx(1 / spectra.SPECTROGRAM_SEGMENT_S)
     assert tt[1] - tt[0] == pytest.approx(1.0)
     ridge = f[np.argmax(s, axis=0)]
     expect = 0.83 + (1.67 - 0.83) * tt / t[-1]
     assert np.max(np.abs(ridge - expect)) <= f[1]
-    _, _, s3 = dsp.spectrogram(np.c_[x, x, x], FS)
+    _, _, s3 = spectra.spectrogram(np.c_[x, x, x], FS)
     assert s3.shape == (3, *s.shape)
 
 
@@ -293,8 +294,8 @@ def test_spectrogram_tracks_a_speed_ramp():
 def test_synchronous_ratio_is_one_for_pure_1x():
     t = _t(60)
     for f0 in (0.83, 1.67):
-        f, p = dsp.psd(np.sin(2 * np.pi * f0 * t + 0.2), FS)
-        assert dsp.synchronous_ratio(f, p, f0) > 0.999
+        f, p = spectra.psd(np.sin(2 * np.pi * f0 * t + 0.2), FS)
+        assert spectra.synchronous_ratio(f, p, f0) > 0.999
 
 
 def test_synchronous_ratio_of_a_mixture_matches_power_shares():
@@ -302,33 +303,33 @@ def test_synchronous_ratio_of_a_mixture_matches_power_shares():
     f0, a1, a2, sigma = 1.67, 1.0, 1.5, 0.8
     x = (a1 * np.sin(2 * np.pi * f0 * t) + a2 * np.sin(2 * np.pi * 4.3 * t)
          + sigma * RNG.standard_normal(t.size))
-    f, p = dsp.psd(x, FS)
+    f, p = spectra.psd(x, FS)
     hw = 0.3
     # White noise spreads sigma^2 evenly over 0..fs/2; the 1x band holds 2*hw of it.
     noise_band = sigma**2 * 2 * hw / (FS / 2)
     total = a1**2 / 2 + a2**2 / 2 + sigma**2 * (1 - 0.1 / (FS / 2))
     expect = (a1**2 / 2 + noise_band) / total
-    got = dsp.synchronous_ratio(f, p, f0, half_width=hw)
+    got = spectra.synchronous_ratio(f, p, f0, half_width=hw)
     assert got == pytest.approx(expect, rel=0.03)
-    assert dsp.synchronous_ratio(f, p, f0) == pytest.approx(got, rel=1e-9)  # default hw
-    h = dsp.harmonic_bands(f, p, f0, 3, half_width=hw)
+    assert spectra.synchronous_ratio(f, p, f0) == pytest.approx(got, rel=1e-9)  # default hw
+    h = spectra.harmonic_bands(f, p, f0, 3, half_width=hw)
     assert h[0] == pytest.approx(got)
     assert h[1] < 0.01 and h[2] < 0.01
     pp = np.c_[p, p]
-    np.testing.assert_allclose(dsp.synchronous_ratio(f, pp, f0), [got, got])
+    np.testing.assert_allclose(spectra.synchronous_ratio(f, pp, f0), [got, got])
 
 
 def test_synchronous_ratio_rejects_bad_arguments():
-    f, p = dsp.psd(RNG.standard_normal(2000), FS)
+    f, p = spectra.psd(RNG.standard_normal(2000), FS)
     with pytest.raises(AnalysisError, match='f_sync'):
-        dsp.synchronous_ratio(f, p, 900.0)
+        spectra.synchronous_ratio(f, p, 900.0)
     with pytest.raises(AnalysisError, match='half_width'):
-        dsp.synchronous_ratio(f, p, 5.0, half_width=0.0)
+        spectra.synchronous_ratio(f, p, 5.0, half_width=0.0)
     with pytest.raises(AnalysisError, match='overlap'):
-        dsp.harmonic_bands(f, p, 1.0, half_width=0.6)
+        spectra.harmonic_bands(f, p, 1.0, half_width=0.6)
     with pytest.raises(AnalysisError, match='bins'):
-        dsp.synchronous_ratio(f[:-1], p, 5.0)
-    assert math.isnan(dsp.harmonic_bands(f, p, 300.0, 2)[1])
+        spectra.synchronous_ratio(f[:-1], p, 5.0)
+    assert math.isnan(spectra.harmonic_bands(f, p, 300.0, 2)[1])
 
 
 # ------------------------------------------------------------------ integration

@@ -8,9 +8,9 @@ import pytest
 from scipy import signal
 
 from drill_twin.errors import ConfigError
-from drill_twin.analysis.live import (
-    AnalysisSettings, DUPLICATE, ERROR, FilteredStream, GAP, LiveAnalyzer, NAN, OK,
-    OUT_OF_ORDER, PSD_ROWS, SampleBuffer, WARN)
+from drill_twin.analysis.buffers import (DUPLICATE, FilteredStream, GAP, NAN, OUT_OF_ORDER,
+                                         SampleBuffer)
+from drill_twin.analysis.live import AnalysisSettings, ERROR, LiveAnalyzer, OK, PSD_ROWS, WARN
 
 NS = 1_000_000_000
 T0 = 1_545_955_200 * NS  # 2018-12-28T00:00:00Z, the simulator's epoch

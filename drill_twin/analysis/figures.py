@@ -20,7 +20,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 import numpy as np
 
-from drill_twin.analysis.report import RunAnalysis, Series
+from drill_twin.analysis.run import RunAnalysis, Series
 
 __all__ = ['make_figures', 'envelope', 'MAX_LINE_POINTS', 'ORBIT_TAIL_S', 'RUN_COLOURS']
 
@@ -78,9 +78,9 @@ def _line(ax: Any, s: Series, scale: float = 1.0, **kw: Any) -> None:
 
 
 def _shade_skip(ax: Any, run: RunAnalysis) -> None:
-    w = run.summary['window']
-    if w['skip_s'] > 0:
-        ax.axvspan(w['start_s'], w['analysis_start_s'], color='0.85', zorder=0, lw=0)
+    w = run.window
+    if w.skip_s > 0:
+        ax.axvspan(w.start_s, w.analysis_start_s, color='0.85', zorder=0, lw=0)
 
 
 # --------------------------------------------------------------------------- orbit
@@ -129,10 +129,10 @@ def orbit_figure(runs: Sequence[RunAnalysis], path: Path) -> bool:
             sel = sx.span & (sx.t_s >= tail)
             label = sx.source.split(' (')[0] if name == 'primary' else name
             ax.plot(1e3 * sx.y[sel], 1e3 * sy.y[sel], label=label, **style)
-        o = r.summary.get('orbit', {})
+        o = r.orbits.get('orbit')
         ax.set_title(f'{r.label}\nlast {min(ORBIT_TAIL_S, t_end - r.span_s[0]):.0f} s: '
-                     f'mean r {1e3 * o.get("mean_radius_m", math.nan):.2f} mm, '
-                     f'{o.get("whirl_direction", "?")} whirl', fontsize=9)
+                     f'mean r {1e3 * (o.metrics.mean_radius_m if o else math.nan):.2f} mm, '
+                     f'{o.metrics.whirl_direction if o else "?"} whirl', fontsize=9)
     handles: dict[str, Any] = {}
     for ax in axes:
         for h, lab in zip(*ax.get_legend_handles_labels()):
@@ -204,10 +204,10 @@ def forces_figure(runs: Sequence[RunAnalysis], path: Path) -> bool:
             if name not in r.series:
                 continue
             s = r.series[name]
-            f = r.summary['forces'].get(name.split('_')[0], {})
+            f = r.forces.get(name.split('_')[0])
             label = r.label
             if f:
-                label += f': mean {f["mean_n"]:.3g} N, RMS {f["rms_n"]:.3g} N'
+                label += f': mean {f.mean_n:.3g} N, RMS {f.rms_n:.3g} N'
             if yscale == 'log':
                 floor = float(np.min(s.ys[s.ys > 0])) / 2 if np.any(s.ys > 0) else 1e-6
                 t, y = envelope(s.t_s[s.span], np.maximum(s.ys, floor))
@@ -314,15 +314,15 @@ def spectrogram_figure(runs: Sequence[RunAnalysis], path: Path) -> bool:
     axes = fig.subplots(1, len(usable), squeeze=False)[0]
     for ax, r in zip(axes, usable):
         sg = r.spectrogram
-        f, t, sxx = sg['f'], sg['t'], sg['S']
+        f, t, sxx = sg.f, sg.t, sg.S
         sel = f <= 1.25 * r.settings.cutoff_hz
         level = 10 * np.log10(np.maximum(sxx[sel], 1e-300))
         vmax = float(level.max())
         mesh = ax.pcolormesh(t, f[sel], level, shading='nearest', cmap='viridis',
                              vmin=vmax - 80, vmax=vmax, rasterized=True)
-        fig.colorbar(mesh, ax=ax, label=f'{sg["label"]} PSD (dB re 1 {sg["unit"]}$^2$/Hz)')
-        if r.drive is not None:
-            td, wd = r.drive
+        fig.colorbar(mesh, ax=ax, label=f'{sg.label} PSD (dB re 1 {sg.unit}$^2$/Hz)')
+        if r.drive_speed is not None:
+            td, wd = r.drive_speed
             for k, colour in ((1, 'tab:red'), (2, 'tab:orange')):
                 ax.plot(td, k * np.abs(wd) / (2 * np.pi), color=colour, lw=1.0,
                         ls='-' if k == 1 else '--', label=f'{k}x drive speed')
@@ -330,7 +330,7 @@ def spectrogram_figure(runs: Sequence[RunAnalysis], path: Path) -> bool:
         ax.set_ylim(0, 1.25 * r.settings.cutoff_hz)
         ax.set_xlabel('time from recording start (s)')
         ax.set_ylabel('frequency (Hz)')
-        ax.set_title(f'{r.label}: {sg["label"]}', fontsize=9)
+        ax.set_title(f'{r.label}: {sg.label}', fontsize=9)
     _save(fig, path)
     return True
 

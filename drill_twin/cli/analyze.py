@@ -67,9 +67,11 @@ def _warning_printer(message, category, filename, lineno, file=None, line=None) 
 
 def cmd_analyze(args: argparse.Namespace) -> int:
     """Run the analysis; package errors propagate to ``cli.main`` (exit status 2)."""
-    from drill_twin.recording.dataset import load_recording
+    from drill_twin.analysis.offline import process
+    from drill_twin.analysis.report import format_text_summary, write_report
+    from drill_twin.analysis.run import AnalysisSettings
     from drill_twin.errors import AnalysisError
-    from drill_twin.analysis.report import AnalysisSettings, format_text_summary, process, write_report
+    from drill_twin.recording.dataset import load_recording
 
     settings = AnalysisSettings(cutoff_hz=args.cutoff, order=args.order, skip_s=args.skip,
                                 clearance_m=args.clearance)

@@ -1,6 +1,6 @@
 """Whirl-orbit metrics of the rotor centre (x, y) in the stationary stator frame.
 
-Conventions (DESIGN.md sections 2 and 4): x, y in m, origin at the stator (borehole)
+Conventions (docs/design.md, frames): x, y in m, origin at the stator (borehole)
 centre, z up. *Forward* whirl is counter-clockwise seen from +z -- a positive angular
 rate of the rotor centre about +z, the same sense as positive drive rotation --
 *backward* whirl is clockwise. The paper's descriptors map onto the metrics as follows:
@@ -11,16 +11,17 @@ rate of the rotor centre about +z, the same sense as positive drive rotation --
 """
 from __future__ import annotations
 
+from dataclasses import asdict, dataclass
 import math
 from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike
 
-from drill_twin.signals.dsp import _check_fs, _check_signal
 from drill_twin.errors import AnalysisError
+from drill_twin.signals.validate import check_fs, check_signal
 
-__all__ = ['orbit_metrics', 'MIN_CONSISTENCY', 'STATIONARY_TOL_M']
+__all__ = ['orbit_metrics', 'OrbitMetrics', 'MIN_CONSISTENCY', 'STATIONARY_TOL_M']
 
 #: Orbits that never leave the orbit centre by more than this (m) are stationary:
 #: ``whirl_direction == 'none'``.
@@ -30,9 +31,36 @@ STATIONARY_TOL_M = 1e-9
 MIN_CONSISTENCY = 0.5
 
 
+@dataclass(frozen=True)
+class OrbitMetrics:
+    """Size, shape, centre and whirl of an orbit; fields as in :func:`orbit_metrics`."""
+
+    centre_x_m: float
+    centre_y_m: float
+    mean_radius_m: float
+    radial_spread_m: float
+    radius_p5_m: float
+    radius_p95_m: float
+    max_radius_m: float
+    orbit_radius_m: float
+    semi_major_m: float
+    semi_minor_m: float
+    major_axis_angle_rad: float
+    aspect_ratio: float
+    whirl_direction: str
+    whirl_frequency_hz: float
+    whirl_consistency: float
+    n_samples: int
+    duration_s: float
+
+    def as_dict(self) -> dict[str, Any]:
+        """The fields as a dict, in declaration order."""
+        return asdict(self)
+
+
 def orbit_metrics(x: ArrayLike, y: ArrayLike, *, fs: float | None = None,
                   t: ArrayLike | None = None,
-                  stationary_tol_m: float = STATIONARY_TOL_M) -> dict[str, Any]:
+                  stationary_tol_m: float = STATIONARY_TOL_M) -> OrbitMetrics:
     """Size, shape, centre and whirl of a rotor-centre orbit.
 
     Parameters
@@ -50,7 +78,7 @@ def orbit_metrics(x: ArrayLike, y: ArrayLike, *, fs: float | None = None,
 
     Returns
     -------
-    dict
+    OrbitMetrics
         ``centre_x_m``, ``centre_y_m``
             Orbit centre, m: the mean position over the longest leading span of whole
             turns (the whole record if there is less than one turn or no consistent
@@ -90,8 +118,8 @@ def orbit_metrics(x: ArrayLike, y: ArrayLike, *, fs: float | None = None,
     AnalysisError
         On empty, non-finite or mismatched inputs, or a bad time base.
     """
-    xa = _check_signal(x, 'x', min_samples=3, max_ndim=1)
-    ya = _check_signal(y, 'y', min_samples=3, max_ndim=1)
+    xa = check_signal(x, 'x', min_samples=3, max_ndim=1)
+    ya = check_signal(y, 'y', min_samples=3, max_ndim=1)
     n = xa.size
     if ya.size != n:
         raise AnalysisError(f'x and y must have the same length, got {n} and {ya.size}')
@@ -100,10 +128,10 @@ def orbit_metrics(x: ArrayLike, y: ArrayLike, *, fs: float | None = None,
     duration = math.nan
     tt = None
     if fs is not None:
-        tt = np.arange(n) / _check_fs(fs)
+        tt = np.arange(n) / check_fs(fs)
         duration = float(tt[-1])
     elif t is not None:
-        ta = _check_signal(t, 't', min_samples=3, max_ndim=1)
+        ta = check_signal(t, 't', min_samples=3, max_ndim=1)
         if ta.size != n:
             raise AnalysisError(f't must have the same length as x ({n}), got {ta.size}')
         if np.any(np.diff(ta) <= 0):
@@ -161,25 +189,10 @@ def orbit_metrics(x: ArrayLike, y: ArrayLike, *, fs: float | None = None,
     if tt is None:
         freq = math.nan
 
-    return {
-        'centre_x_m': cx,
-        'centre_y_m': cy,
-        'mean_radius_m': float(r.mean()),
-        'radial_spread_m': float(r.std()),
-        'radius_p5_m': float(np.percentile(r, 5)),
-        'radius_p95_m': float(np.percentile(r, 95)),
-        'max_radius_m': float(r.max()),
-        'orbit_radius_m': float(np.hypot(dx, dy).mean()),
-        'semi_major_m': semi_major,
-        'semi_minor_m': semi_minor,
-        'major_axis_angle_rad': angle,
-        'aspect_ratio': aspect,
-        'whirl_direction': direction,
-        'whirl_frequency_hz': freq,
-        'whirl_consistency': consistency,
-        'n_samples': n,
-        'duration_s': duration,
-    }
+    return OrbitMetrics(cx, cy, float(r.mean()), float(r.std()), float(np.percentile(r, 5)),
+                        float(np.percentile(r, 95)), float(r.max()),
+                        float(np.hypot(dx, dy).mean()), semi_major, semi_minor, angle, aspect,
+                        direction, freq, consistency, n, duration)
 
 
 def _polar_angle(x: np.ndarray, y: np.ndarray, cx: float, cy: float) -> np.ndarray:

@@ -28,14 +28,15 @@ import numpy as np
 import yaml
 
 from drill_twin.config import Config, parameter_specs
-from drill_twin.signals.dsp import find_peaks_spectrum, psd, synchronous_ratio
+from drill_twin.contract.units import RPM
 from drill_twin.errors import ConfigError, DrillTwinError
 from drill_twin.model.rotor import Model, ModelDivergedError
-from drill_twin.signals.orbit import orbit_metrics
 from drill_twin.model.stability import growth_rate
+from drill_twin.signals.metrics import spectrum_metrics, sync_frequency
+from drill_twin.signals.orbit import orbit_metrics
+from drill_twin.signals.spectra import psd
 
-RPM = math.pi / 30.0
-SWEEP_VERSION = 1  # bump when the metrics or the model change meaning
+SWEEP_VERSION = 2  # bump when the metrics or the model change meaning
 
 METRICS = ('mean_radius_m', 'radial_spread_m', 'max_radius_m', 'aspect_ratio',
            'whirl_direction', 'whirl_frequency_hz', 'dominant_frequency_hz',
@@ -138,19 +139,17 @@ def run_case(cfg: Config, settings: SweepSettings) -> dict[str, Any]:
                    wall_time_s=time.perf_counter() - t0)
         return row
     orbit = orbit_metrics(out.x, out.y, fs=fs)
-    f, p = psd(np.column_stack([out.x, out.y]), fs)
-    p_sum = p.sum(axis=1)
-    peaks = find_peaks_spectrum(f, p_sum, n=1)
+    spectrum = spectrum_metrics(*psd(np.column_stack([out.x, out.y]), fs),
+                                sync_frequency(omega))
     row.update({
-        'mean_radius_m': orbit['mean_radius_m'],
-        'radial_spread_m': orbit['radial_spread_m'],
-        'max_radius_m': orbit['max_radius_m'],
-        'aspect_ratio': orbit['aspect_ratio'],
-        'whirl_direction': orbit['whirl_direction'],
-        'whirl_frequency_hz': orbit['whirl_frequency_hz'],
-        'dominant_frequency_hz': peaks[0][0] if peaks else math.nan,
-        'synchronous_ratio': float(synchronous_ratio(f, p_sum, abs(omega) / (2 * math.pi)))
-        if omega != 0 else math.nan,
+        'mean_radius_m': orbit.mean_radius_m,
+        'radial_spread_m': orbit.radial_spread_m,
+        'max_radius_m': orbit.max_radius_m,
+        'aspect_ratio': orbit.aspect_ratio,
+        'whirl_direction': orbit.whirl_direction,
+        'whirl_frequency_hz': orbit.whirl_frequency_hz,
+        'dominant_frequency_hz': spectrum.dominant_frequency_hz,
+        'synchronous_ratio': spectrum.synchronous_ratio,
         'mud_force_rms_n': float(np.sqrt(np.mean(out.mud_fx ** 2 + out.mud_fy ** 2))),
         'contact_force_rms_n': float(np.sqrt(np.mean(out.contact_fx ** 2
                                                      + out.contact_fy ** 2))),

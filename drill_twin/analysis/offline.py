@@ -1,0 +1,222 @@
+"""The paper's offline processing of a recording (docs/design.md, analysis).
+
+:func:`process` takes a :class:`~drill_twin.recording.dataset.Recording`: zero-phase
+Butterworth low-pass of every signal (:mod:`drill_twin.analysis.series`), start-up skip
+(:func:`~drill_twin.analysis.drive.choose_skip`), Welch PSDs with the shared metrics
+(:mod:`drill_twin.signals.metrics`), orbit and whirl metrics against the clearance, and
+force statistics. Displacement is ``/rig/truth`` when recorded, else integrated from
+``/rig/accel``; with both, the integrated orbit is reported beside the truth as a check.
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, replace
+import os
+from typing import Any, Optional
+
+import numpy as np
+
+from drill_twin.analysis.drive import choose_skip, drive_speed, drive_summary, speed_varies
+from drill_twin.analysis.run import (AnalysisSettings, DriveSummary, ForceSummary,
+                                     OrbitSummary, RunAnalysis, Series, SignalSummary,
+                                     Spectrogram, WindowSummary)
+from drill_twin.analysis.series import build_series
+from drill_twin.errors import AnalysisError
+from drill_twin.recording.dataset import Recording
+from drill_twin.signals.metrics import signal_stats, spectrum_metrics, whirl_metrics
+from drill_twin.signals.orbit import orbit_metrics
+from drill_twin.signals.spectra import (LOW_FREQUENCY_FLOOR_HZ, psd, spectrogram,
+                                        welch_segments, whirl_psd)
+
+__all__ = ['analyze', 'process']
+
+#: Orbits analysed: summary key -> (x, y) series.
+ORBITS = (('orbit', ('disp_x', 'disp_y')), ('orbit_integrated', ('disp_int_x', 'disp_int_y')),
+          ('orbit_twin', ('twin_disp_x', 'twin_disp_y')))
+
+
+def _signal_summary(s: Series, f_sync: Optional[float], settings: AnalysisSettings
+                    ) -> tuple[SignalSummary, Optional[tuple[np.ndarray, np.ndarray]]]:
+    y = s.ys
+    head = dict(label=s.label, unit=s.unit, source=s.source, fs_hz=s.fs,
+                n_samples=int(y.size), filtered=s.filtered)
+    if y.size == 0:
+        return SignalSummary(**head), None
+    stats = signal_stats(y)
+    nperseg, noverlap = welch_segments(s.fs, y.shape[0], settings.psd_segment_s,
+                                       settings.psd_overlap)
+    try:
+        f, p = psd(y, s.fs, nperseg=nperseg, noverlap=noverlap, window=settings.psd_window)
+    except AnalysisError as exc:
+        return SignalSummary(**head, stats=stats, psd_error=str(exc)), None
+    sm = spectrum_metrics(f, p, f_sync, n_peaks=3, n_harmonics=settings.n_harmonics)
+    order = sm.dominant_frequency_hz / f_sync if f_sync else None
+    return SignalSummary(**head, stats=stats, nperseg=nperseg, noverlap=noverlap,
+                         spectrum=sm, dominant_order=order), (f, p)
+
+
+def _orbit(sx: Series, sy: Series, f_sync: Optional[float], settings: AnalysisSettings,
+           contact: Optional[Series]) -> tuple[OrbitSummary, tuple[np.ndarray, np.ndarray]]:
+    x, y = sx.ys, sy.ys
+    nperseg, noverlap = welch_segments(sx.fs, x.size, settings.psd_segment_s,
+                                       settings.psd_overlap)
+    f, p = whirl_psd(x, y, sx.fs, nperseg=nperseg, noverlap=noverlap,
+                     window=settings.psd_window)
+    whirl = whirl_metrics(f, p)
+    clearance = settings.clearance
+    contact_fraction = contact_source = None
+    if contact is not None:
+        c = contact.raw[contact.span]
+        contact_fraction = float(np.mean(c > settings.contact_threshold_n))
+        contact_source = contact.source
+    return OrbitSummary(
+        orbit_metrics(x, y, fs=sx.fs), whirl, sx.source, clearance,
+        float(np.mean(np.hypot(x, y) > clearance)),
+        abs(whirl.peak_frequency_hz) / f_sync if f_sync else None,
+        contact_fraction, contact_source), (f, p)
+
+
+def _processing(settings: AnalysisSettings, series: dict[str, Series]) -> dict[str, Any]:
+    """The ``settings`` entry of a run in ``summary.json``."""
+    fs_main = next((series[k].fs for k in ('disp_x', 'accel_x') if k in series), None)
+    nperseg = noverlap = None
+    if fs_main is not None:
+        nperseg, noverlap = welch_segments(fs_main, None, settings.psd_segment_s,
+                                           settings.psd_overlap)
+    return {
+        'filter': {'type': 'butterworth', 'btype': 'lowpass', 'order': settings.order,
+                   'cutoff_hz': settings.cutoff_hz, 'zero_phase': True,
+                   'implementation': 'scipy.signal.sosfiltfilt (forward and backward: no '
+                   'delay, offline only; magnitude |H|^2, -6 dB at the cut-off)'},
+        'psd': {'method': 'welch', 'window': settings.psd_window,
+                'segment_s': settings.psd_segment_s, 'overlap': settings.psd_overlap,
+                'nperseg': nperseg, 'noverlap': noverlap,
+                'fs_hz': fs_main, 'detrend': 'constant', 'scaling': 'density',
+                'resolution_hz': 1.0 / settings.psd_segment_s,
+                'note': 'per signal: nperseg = segment_s * fs, shortened to the span if '
+                'shorter'},
+        'integration': {'highpass_hz': settings.integration_highpass_hz,
+                        'order': settings.integration_order,
+                        'method': 'drill_twin.signals.dsp.integrate_acceleration (trapezoid, '
+                        'detrend, zero-phase DCT high-pass) on the filtered acceleration'},
+        'n_harmonics': settings.n_harmonics, 'min_frequency_hz': LOW_FREQUENCY_FLOOR_HZ,
+        'clearance_m': settings.clearance,
+        'contact_threshold_n': settings.contact_threshold_n,
+        'parameters': asdict(settings),
+    }
+
+
+def _default_label(rec: Recording, drive: DriveSummary) -> str:
+    name = os.path.basename(rec.path)
+    rpm = drive.mean_rpm
+    if rpm is None:
+        return name
+    return f'{name} ({rpm:.0f} rpm{", varying" if drive.speed_varies else ""})'
+
+
+def _forces(series: dict[str, Series]) -> dict[str, ForceSummary]:
+    forces = {}
+    for name in ('mud', 'contact'):
+        s = series.get(f'{name}_force')
+        if s is not None and s.ys.size:
+            m = s.ys
+            forces[name] = ForceSummary(float(m.mean()), float(np.sqrt(np.mean(m * m))),
+                                        float(m.std()), float(m.max()),
+                                        float(m.std() / m.mean()) if m.mean() > 0 else None,
+                                        s.source)
+    return forces
+
+
+def _spectrogram(series: dict[str, Series]) -> Optional[Spectrogram]:
+    name = next((k for k in ('disp_x', 'accel_x', 'twin_disp_x') if k in series), None)
+    if name is None:
+        return None
+    s = series[name]
+    try:
+        f, t, sxx = spectrogram(s.y, s.fs)
+    except AnalysisError:
+        return None
+    return Spectrogram(name, s.label, s.unit, f, t + float(s.t_s[0]), sxx)
+
+
+def process(recording: Recording, settings: Optional[AnalysisSettings] = None, *,
+            label: Optional[str] = None) -> RunAnalysis:
+    """Analyse a loaded recording; see the module docstring for the steps.
+
+    Parameters
+    ----------
+    recording : Recording
+        From :func:`~drill_twin.recording.dataset.load_recording`.
+    settings : AnalysisSettings, optional
+        Defaults: the paper's processing.
+    label : str, optional
+        Name of the run in figures and tables (default: file name and mean speed).
+
+    Returns
+    -------
+    RunAnalysis
+        Typed results; ``summary`` is the JSON-able entry (docs/summary-schema.md).
+
+    Raises
+    ------
+    AnalysisError
+        Nothing left after the skip, or no signal that can be analysed.
+    """
+    settings = settings or AnalysisSettings()
+    rec = recording
+    notes: list[str] = []
+    skip, rule, settle = choose_skip(rec, settings)
+    span = (rec.window_start_s + skip, rec.window_end_s)
+    drive_arr = drive_speed(rec)
+    varies = speed_varies(rec, *(drive_arr or (None, None)),
+                          (rec.window_start_s, rec.window_end_s))
+    drive = drive_summary(rec, drive_arr, span, varies, settle, notes)
+    f_sync = drive.sync_frequency_hz
+    rates = [s.rate_hz for s in rec.streams.values() if s.rate_hz]
+    if rates and settings.cutoff_hz >= max(rates) / 2:
+        raise AnalysisError(f'cutoff = {settings.cutoff_hz:g} Hz is out of range: allowed '
+                            f'0 < cutoff < fs/2 = {max(rates) / 2:g} Hz (fastest stream of '
+                            f'{rec.path} at {max(rates):g} Hz)')
+    series = build_series(rec, settings, span, notes)
+    if not series:
+        counts = ', '.join(f'{t}: {len(s)}' for t, s in rec.streams.items()) or 'none'
+        raise AnalysisError(f'{rec.path}: nothing to analyse in the window '
+                            f'{rec.window_start_s:g}-{rec.window_end_s:g} s: a signal needs '
+                            f'at least 16 samples (samples per topic: {counts})')
+    signals: dict[str, SignalSummary] = {}
+    spectra: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+    for name, s in series.items():
+        signals[name], spec = _signal_summary(s, f_sync, settings)
+        if spec is not None:
+            spectra[name] = spec
+    if not spectra:
+        raise AnalysisError(f'{rec.path}: the analysis span {span[0]:g}-{span[1]:g} s is too '
+                            f'short for a spectrum of any signal')
+    orbits: dict[str, OrbitSummary] = {}
+    whirl = None
+    for key, (nx, ny) in ORBITS:
+        if nx in series and series[nx].ys.size >= 16:
+            orbits[key], ws = _orbit(series[nx], series[ny], f_sync, settings,
+                                     series.get('contact_force'))
+            if key == 'orbit':
+                whirl = ws
+    if 'orbit' in orbits and 'orbit_integrated' in orbits:
+        truth_r = orbits['orbit'].metrics.mean_radius_m
+        oi = orbits['orbit_integrated']
+        orbits['orbit_integrated'] = replace(
+            oi, compared_to_truth=True,
+            mean_radius_error=oi.metrics.mean_radius_m / truth_r - 1.0 if truth_r else None)
+    window = WindowSummary(rec.window_start_s, rec.window_end_s, rec.window_duration_s, skip,
+                           rule, span[0], span[1], span[1] - span[0])
+    return RunAnalysis(label or _default_label(rec, drive), rec, settings, window, drive,
+                       signals, orbits, _forces(series), _processing(settings, series), notes,
+                       series, spectra, whirl, drive_arr,
+                       _spectrogram(series) if varies else None, f_sync, span)
+
+
+def analyze(recording: Recording, settings: Optional[AnalysisSettings] = None
+            ) -> dict[str, Any]:
+    """The analysis of one recording as the JSON-able run entry of ``summary.json``.
+
+    Every key and unit is documented in docs/summary-schema.md.
+    """
+    return process(recording, settings).summary

@@ -1,0 +1,323 @@
+"""What the offline analysis of one recording produces: settings, series and results.
+
+The result dataclasses are typed; ``to_json`` gives each one's entry of ``summary.json``
+(docs/summary-schema.md), and :attr:`RunAnalysis.summary` the whole run entry.
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+import math
+from typing import Any, Optional
+
+import numpy as np
+
+from drill_twin.config import Config
+from drill_twin.contract.units import RAD_S_TO_RPM
+from drill_twin.errors import AnalysisError
+from drill_twin.recording.dataset import Recording
+from drill_twin.signals.metrics import SignalStats, SpectrumMetrics, WhirlMetrics
+from drill_twin.signals.orbit import OrbitMetrics
+from drill_twin.signals.validate import MAX_ORDER
+
+__all__ = ['AnalysisSettings', 'DriveSummary', 'ForceSummary', 'OrbitSummary', 'RunAnalysis',
+           'Series', 'SignalSummary', 'Spectrogram', 'WindowSummary']
+
+
+@dataclass(frozen=True)
+class AnalysisSettings:
+    """Everything the analysis can be told; validated on construction.
+
+    Parameters
+    ----------
+    cutoff_hz : float
+        Low-pass cut-off, Hz (paper: 20).
+    order : int
+        Butterworth order (paper: 3).
+    skip_s : float or None
+        Start-up transient to discard, s from the window start; None chooses it
+        (:func:`choose_skip`).
+    skip_fraction : float
+        Automatic skip: at least this fraction of the window (default 0.25).
+    settle_tolerance : float
+        Automatic skip: the drive counts as settled once it stays within this fraction of
+        its final speed (default 0.02).
+    psd_segment_s : float
+        Welch segment length, s (default 10 s: 0.1 Hz bins).
+    psd_overlap : float
+        Welch overlap as a fraction of the segment, [0, 1) (default 0.5).
+    psd_window : str
+        Welch window (default 'hann').
+    integration_highpass_hz : float
+        Drift high-pass of the acceleration integration, Hz (default 0.3, below 1x at
+        50 rpm).
+    integration_order : int
+        Order of that high-pass (default 3: flatter in band than 2 and less sensitive
+        to sensor noise below the corner).
+    n_harmonics : int
+        Harmonics of 1x reported and marked (default 3).
+    clearance_m : float or None
+        Radial clearance, m; None takes it from the default configuration (15 mm).
+    contact_threshold_n : float
+        Contact-force magnitude above which a sample counts as in contact, N.
+    """
+
+    cutoff_hz: float = 20.0
+    order: int = 3
+    skip_s: Optional[float] = None
+    skip_fraction: float = 0.25
+    settle_tolerance: float = 0.02
+    psd_segment_s: float = 10.0
+    psd_overlap: float = 0.5
+    psd_window: str = 'hann'
+    integration_highpass_hz: float = 0.3
+    integration_order: int = 3
+    n_harmonics: int = 3
+    clearance_m: Optional[float] = None
+    contact_threshold_n: float = 1e-6
+
+    def __post_init__(self) -> None:
+        def need(ok: bool, key: str, allowed: str) -> None:
+            if not ok:
+                raise AnalysisError(f'{key} = {getattr(self, key)!r} is out of range: '
+                                    f'allowed range {allowed}')
+
+        def pos(v: Any) -> bool:
+            return isinstance(v, (int, float)) and math.isfinite(v) and v > 0
+
+        need(pos(self.cutoff_hz), 'cutoff_hz', '(0, fs/2) Hz')
+        need(isinstance(self.order, int) and 1 <= self.order <= MAX_ORDER, 'order',
+             f'1..{MAX_ORDER}')
+        need(self.skip_s is None or (isinstance(self.skip_s, (int, float))
+                                     and math.isfinite(self.skip_s) and self.skip_s >= 0),
+             'skip_s', '[0, window length) s')
+        need(0.0 <= self.skip_fraction < 1.0, 'skip_fraction', '[0, 1)')
+        need(0.0 < self.settle_tolerance < 1.0, 'settle_tolerance', '(0, 1)')
+        need(pos(self.psd_segment_s), 'psd_segment_s', '(0, inf) s')
+        need(0.0 <= self.psd_overlap < 1.0, 'psd_overlap', '[0, 1)')
+        need(pos(self.integration_highpass_hz), 'integration_highpass_hz', '(0, fs/2) Hz')
+        need(isinstance(self.integration_order, int) and 1 <= self.integration_order <= 10,
+             'integration_order', '1..10')
+        need(isinstance(self.n_harmonics, int) and 1 <= self.n_harmonics <= 10,
+             'n_harmonics', '1..10')
+        need(self.clearance_m is None or pos(self.clearance_m), 'clearance_m', '(0, inf) m')
+        need(self.contact_threshold_n >= 0, 'contact_threshold_n', '[0, inf) N')
+
+    @property
+    def clearance(self) -> float:
+        """Radial clearance in m (given, or that of the default configuration)."""
+        return Config().clearance if self.clearance_m is None else float(self.clearance_m)
+
+
+@dataclass
+class Series:
+    """One filtered signal over the whole window, with the analysis span marked.
+
+    ``t_s`` in s from the recording start; ``y`` filtered (zero phase), in ``unit``;
+    ``raw`` the unfiltered samples on the same grid; ``span`` the boolean mask of the
+    analysis span.
+    """
+
+    name: str
+    label: str
+    unit: str
+    source: str
+    t_s: np.ndarray
+    y: np.ndarray
+    raw: np.ndarray
+    span: np.ndarray
+    fs: float
+    filtered: bool = True
+
+    @property
+    def ys(self) -> np.ndarray:
+        """Filtered samples in the analysis span."""
+        return self.y[self.span]
+
+
+@dataclass(frozen=True)
+class WindowSummary:
+    """The time window, s from the recording start, and the start-up skip."""
+
+    start_s: float
+    end_s: float
+    duration_s: float
+    skip_s: float
+    skip_rule: str
+    analysis_start_s: float
+    analysis_end_s: float
+    analysis_duration_s: float
+
+
+@dataclass(frozen=True)
+class DriveSummary:
+    """Drive speed over the analysis span, rad/s; the 1x frequency, Hz.
+
+    ``source`` is ``/drive/state`` (statistics), ``/drive/command`` (the command in
+    force at the span end: ``mean_rad_s`` only) or None (nothing: no 1x frequency).
+    """
+
+    source: Optional[str]
+    speed_varies: bool
+    settle_time_s: float
+    n_samples: Optional[int] = None
+    mean_rad_s: Optional[float] = None
+    std_rad_s: Optional[float] = None
+    min_rad_s: Optional[float] = None
+    max_rad_s: Optional[float] = None
+    sync_frequency_hz: Optional[float] = None
+
+    @property
+    def mean_rpm(self) -> Optional[float]:
+        """Mean speed in rpm (None without a speed)."""
+        return None if self.mean_rad_s is None else self.mean_rad_s * RAD_S_TO_RPM
+
+    def to_json(self) -> dict[str, Any]:
+        out: dict[str, Any] = {'source': self.source, 'speed_varies': self.speed_varies,
+                               'settle_time_s': self.settle_time_s}
+        if self.n_samples is not None:
+            out['n_samples'] = self.n_samples
+            for key in ('mean', 'std', 'min', 'max'):
+                value = getattr(self, f'{key}_rad_s')
+                out[f'{key}_rad_s'] = value
+                out[f'{key}_rpm'] = value * RAD_S_TO_RPM
+        elif self.mean_rad_s is not None:
+            out.update(mean_rad_s=self.mean_rad_s, mean_rpm=self.mean_rpm)
+        out['sync_frequency_hz'] = self.sync_frequency_hz
+        return out
+
+
+@dataclass(frozen=True)
+class SignalSummary:
+    """Statistics and spectrum of one :class:`Series` over the analysis span."""
+
+    label: str
+    unit: str
+    source: str
+    fs_hz: float
+    n_samples: int
+    filtered: bool
+    stats: Optional[SignalStats] = None
+    psd_error: Optional[str] = None
+    nperseg: Optional[int] = None
+    noverlap: Optional[int] = None
+    spectrum: Optional[SpectrumMetrics] = None
+    dominant_order: Optional[float] = None
+
+    def to_json(self) -> dict[str, Any]:
+        out: dict[str, Any] = {'label': self.label, 'unit': self.unit, 'source': self.source,
+                               'fs_hz': self.fs_hz, 'n_samples': self.n_samples,
+                               'filtered': self.filtered}
+        if self.stats is not None:
+            out.update(asdict(self.stats))
+        if self.psd_error is not None:
+            out['psd_error'] = self.psd_error
+        sp = self.spectrum
+        if sp is not None:
+            out.update(nperseg=self.nperseg, noverlap=self.noverlap,
+                       resolution_hz=sp.resolution_hz,
+                       dominant_frequency_hz=sp.dominant_frequency_hz,
+                       peaks=[{'frequency_hz': f, 'psd': p} for f, p in sp.peaks],
+                       dominant_order=self.dominant_order,
+                       synchronous_ratio=sp.synchronous_ratio,
+                       harmonic_shares=list(sp.harmonic_shares))
+        return out
+
+
+@dataclass(frozen=True)
+class OrbitSummary:
+    """An orbit (truth, integrated or twin) against the clearance, with its whirl."""
+
+    metrics: OrbitMetrics
+    whirl: WhirlMetrics
+    source: str
+    clearance_m: float
+    beyond_clearance_fraction: float
+    whirl_order: Optional[float]
+    contact_fraction: Optional[float] = None
+    contact_source: Optional[str] = None
+    #: Set on the integrated orbit when a truth orbit exists: radius / truth radius - 1.
+    compared_to_truth: bool = False
+    mean_radius_error: Optional[float] = None
+
+    def to_json(self) -> dict[str, Any]:
+        m = self.metrics
+        out = m.as_dict()
+        out.update(source=self.source, clearance_m=self.clearance_m,
+                   mean_radius_over_clearance=m.mean_radius_m / self.clearance_m,
+                   beyond_clearance_fraction=self.beyond_clearance_fraction,
+                   whirl_peak_frequency_hz=self.whirl.peak_frequency_hz,
+                   forward_power_fraction=self.whirl.forward_power_fraction,
+                   whirl_order=self.whirl_order)
+        if self.contact_fraction is not None:
+            out.update(contact_fraction=self.contact_fraction,
+                       contact_source=self.contact_source)
+        if self.compared_to_truth:
+            out['mean_radius_error'] = self.mean_radius_error
+        return out
+
+
+@dataclass(frozen=True)
+class ForceSummary:
+    """Statistics of a force magnitude over the span, N; ``variation`` = std / mean."""
+
+    mean_n: float
+    rms_n: float
+    std_n: float
+    max_n: float
+    variation: Optional[float]
+    source: str
+
+
+@dataclass(frozen=True)
+class Spectrogram:
+    """Short-time PSD of one series: ``f`` in Hz, ``t`` in s from the recording start."""
+
+    name: str
+    label: str
+    unit: str
+    f: np.ndarray
+    t: np.ndarray
+    S: np.ndarray
+
+
+@dataclass
+class RunAnalysis:
+    """What :func:`~drill_twin.analysis.offline.process` found, typed, with the arrays the
+    figures need."""
+
+    label: str
+    recording: Recording
+    settings: AnalysisSettings
+    window: WindowSummary
+    drive: DriveSummary
+    signals: dict[str, SignalSummary]
+    orbits: dict[str, OrbitSummary]
+    forces: dict[str, ForceSummary]
+    processing: dict[str, Any]
+    notes: list[str]
+    series: dict[str, Series] = field(default_factory=dict)
+    spectra: dict[str, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
+    whirl_spectrum: Optional[tuple[np.ndarray, np.ndarray]] = None
+    drive_speed: Optional[tuple[np.ndarray, np.ndarray]] = None    # t_s, omega (rad/s)
+    spectrogram: Optional[Spectrogram] = None
+    f_sync: Optional[float] = None
+    span_s: tuple[float, float] = (0.0, 0.0)
+
+    @property
+    def speed_varies(self) -> bool:
+        """True when the drive speed changes within the window (steps, ramp)."""
+        return self.drive.speed_varies
+
+    @property
+    def summary(self) -> dict[str, Any]:
+        """The run's entry of ``summary.json`` (before NaN -> null)."""
+        return {'label': self.label,
+                'recording': self.recording.describe(),
+                'window': asdict(self.window),
+                'settings': self.processing,
+                'drive': self.drive.to_json(),
+                'signals': {k: s.to_json() for k, s in self.signals.items()},
+                **{k: o.to_json() for k, o in self.orbits.items()},
+                'forces': {k: asdict(f) for k, f in self.forces.items()},
+                'notes': list(self.notes),
+                'warnings': list(self.recording.warnings)}
