@@ -3,7 +3,8 @@ import numpy as np
 import pytest
 
 from drill_twin.cli.main import main
-from drill_twin.recording.mcap_io import iter_messages, summary
+from drill_twin.recording.reader import iter_messages
+from drill_twin.recording.summary import summary
 
 PER_SAMPLE = ('/rig/accel', '/rig/torque', '/rig/truth', '/twin/state', '/twin/accel',
               '/twin/mud_force', '/twin/contact_force')
@@ -12,6 +13,12 @@ PER_SAMPLE = ('/rig/accel', '/rig/torque', '/rig/truth', '/twin/state', '/twin/a
 def _stamps(path, topic):
     return np.array([m.header.stamp.sec * 10**9 + m.header.stamp.nanosec
                      for _, _, _, _, m in iter_messages(path, [topic])], dtype=np.int64)
+
+
+def _positions(path, topic):
+    """{stamp: (x, y, twist)} of a rotor JointState stream."""
+    return {t: np.array(m.position[:3]) for t, m in zip(
+        _stamps(path, topic), (m for *_, m in iter_messages(path, [topic])))}
 
 
 @pytest.fixture(scope='module')
@@ -76,14 +83,21 @@ def test_lab_against_a_recording(tmp_path):
     t_twin = _stamps(rec, '/twin/state')
     t_meas = _stamps(sim, '/rig/accel')
     assert t_meas[0] - 10**9 <= t_twin[0] and t_twin[-1] <= t_meas[-1] + 10**9
-    # and it predicts the measured (simulated) orbit: same model, same drive speed
-    truth = {t: m.position[0] for t, m in zip(_stamps(sim, '/rig/truth'),
-                                               (m for *_, m in iter_messages(sim, ['/rig/truth'])))}
-    twin = {t: m.position[0] for t, m in zip(t_twin,
-                                              (m for *_, m in iter_messages(rec, ['/twin/state'])))}
-    common = sorted(set(truth) & set(twin))[-1000:]
-    err = np.array([truth[t] - twin[t] for t in common])
-    assert len(common) > 500 and np.sqrt(np.mean(err ** 2)) < 1e-3
+    # and it reproduces the simulated rig sample by sample. Both run the same model from
+    # the same initial state on the same 1 ms grid; the one difference is the drive: the
+    # simulation integrates the servo, the twin follows its 100 Hz /drive/state samples
+    # linearly interpolated. Through the 0-50 rpm ramp that interpolation shifts the rotor
+    # angle by well under 1 mrad (measured: 0.5 mrad of twist), which moves the ~4 mm
+    # orbit by a few um (measured: 2.8 um RMS, 5 um at most). The bounds leave a factor
+    # of 4-7: a 1 degree phase error of the twin (70 um) fails them.
+    truth = _positions(sim, '/rig/truth')
+    twin = _positions(rec, '/twin/state')
+    common = sorted(set(truth) & set(twin))
+    assert len(common) > 3000
+    err = np.array([truth[t] - twin[t] for t in common])          # (x, y, twist)
+    radial = np.hypot(err[:, 0], err[:, 1])
+    assert np.sqrt(np.mean(radial ** 2)) < 20e-6 and radial.max() < 30e-6, radial.max()
+    assert np.abs(err[:, 2]).max() < 2e-3                         # twist, rad
 
 
 def test_lab_refuses_bad_input(tmp_path, capsys):
