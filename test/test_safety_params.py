@@ -30,7 +30,7 @@ from sensor_msgs.msg import JointState  # noqa: E402
 from drill_twin.config import parameter_specs  # noqa: E402
 from drill_twin.model.rotor import substeps  # noqa: E402
 from drill_twin.model.physics import pack_params  # noqa: E402
-from drill_twin.nodes._model_node import ModelNode  # noqa: E402
+from drill_twin.nodes.model_node import ModelNode  # noqa: E402
 from drill_twin.nodes.rig import RigNode  # noqa: E402
 from drill_twin.nodes.servo_drive import ServoDriveNode  # noqa: E402
 from drill_twin.nodes.twin import TwinNode  # noqa: E402

@@ -6,7 +6,7 @@ counter, nothing of the bad block published, the model re-initialised at rest at
 angle and speed, the twin running on. Real-time catch-up: a stall beyond ``max_backlog``
 is skipped once and counted, a shorter one caught up in bounded blocks without a gap. Bad
 ``/drive/state`` streams: each kind of bad sample dropped and counted by reason, gaps
-waited for then bridged by holding the last speed. Policies: ``drill_twin.nodes._model_node``.
+waited for then bridged by holding the last speed. Policies: ``drill_twin.nodes.model_node``.
 """
 from __future__ import annotations
 
@@ -24,7 +24,7 @@ from sensor_msgs.msg import JointState  # noqa: E402
 from std_msgs.msg import Float64, Float64MultiArray  # noqa: E402
 
 from drill_twin.nodes._common import set_stamp, stamp_ns  # noqa: E402
-from drill_twin.nodes._model_node import CATCHUP_BLOCKS  # noqa: E402
+from drill_twin.nodes.model_node import CATCHUP_BLOCKS  # noqa: E402
 from drill_twin.nodes.rig import RigNode  # noqa: E402
 from drill_twin.nodes.servo_drive import ServoDriveNode  # noqa: E402
 from drill_twin.nodes.twin import TwinNode  # noqa: E402

@@ -80,24 +80,52 @@ class Model:
 
     def __init__(self, cfg: Config, sample_rate: float | None = None, omega0: float = 0.0,
                  *, prescribed: bool = False):
-        self.cfg = cfg
         self.prescribed = bool(prescribed)
-        self.params = pack_params(cfg, prescribed=self.prescribed)
         self.sample_rate = float(sample_rate or cfg.sensors.rate)
         self.sample_dt = 1.0 / self.sample_rate
-        self.nsub, self.h = substeps(self.sample_dt, cfg.solver.dt)
+        self.reconfigure(cfg)
         self.state = initial_state(cfg, omega0)
         self.t_ns = 0
         self._sample_ns = 1e9 / self.sample_rate
         self._n_samples = 0
         warm()
 
-    def reset(self, state: np.ndarray | None = None, omega0: float = 0.0) -> None:
-        """Back to the initial state (or ``state``) at t = 0."""
-        self.state = (initial_state(self.cfg, omega0) if state is None
-                      else np.array(state, dtype=np.float64))
+    def reset(self, state: np.ndarray | None = None, omega0: float = 0.0,
+              angle: float = 0.0) -> None:
+        """Back to t = 0 in ``state``, or the initial state with the drive at ``omega0``.
+
+        ``omega0`` in rad/s; ``angle`` (rad) is then the drive and rotor angle.
+        """
+        if state is None:
+            state = initial_state(self.cfg, omega0)
+            state[COL['beta']] = state[COL['phi']] = angle
+        self.state = np.array(state, dtype=np.float64)
         self.t_ns = 0
         self._n_samples = 0
+
+    def reset_at_rest(self, angle: float, omega: float) -> None:
+        """Rotor centred and untwisted, turning with the drive at ``angle`` (rad), ``omega``
+        (rad/s); the time is kept."""
+        s = np.zeros_like(self.state)
+        s[COL['beta']] = s[COL['phi']] = angle
+        s[COL['betadot']] = s[COL['omega_d']] = omega
+        self.state = s
+
+    def reconfigure(self, cfg: Config) -> None:
+        """New parameters for the next samples; the state and the time are kept."""
+        self.cfg = cfg
+        self.params = pack_params(cfg, prescribed=self.prescribed)
+        self.nsub, self.h = substeps(self.sample_dt, cfg.solver.dt)
+
+    @property
+    def drive_angle(self) -> float:
+        """Drive angle of the current state, rad."""
+        return float(self.state[COL['phi']])
+
+    @property
+    def drive_speed(self) -> float:
+        """Drive speed of the current state, rad/s."""
+        return float(self.state[COL['omega_d']])
 
     def advance(self, n: int, omega_cmd: float | np.ndarray) -> Outputs:
         """Integrate ``n`` output samples; ``omega_cmd`` is a scalar or one value per sample."""
@@ -114,12 +142,6 @@ class Model:
                 f'(solver.dt = {self.cfg.solver.dt:g} s); check the parameters')
         return Outputs(t_ns, out)
 
-    def outputs_now(self, omega_cmd: float = 0.0) -> np.ndarray:
-        """One output row for the current state."""
-        row = np.empty(N_OUT)
-        K.outputs(self.state, self.params, float(omega_cmd), row)
-        return row
-
 
 _WARM = False
 
@@ -129,8 +151,7 @@ def warm() -> None:
     global _WARM
     if _WARM:
         return
-    from drill_twin.model.physics import pack_params as _pp
-    p = _pp(Config())
+    p = pack_params(Config())
     s = initial_state(Config(), 1.0)
     out = np.empty((2, N_OUT))
     K.integrate(s, p, np.ones(2), 1e-4, 2, out)

@@ -80,23 +80,22 @@ import time
 from typing import Any, Optional
 
 import rclpy
-from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
-from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.topic_or_service_is_hidden import topic_or_service_is_hidden
 import yaml
 
+from drill_twin.config import param_metadata
 from drill_twin.contract import msgdefs
 from drill_twin.errors import ConfigError, RecordingError
 from drill_twin.recording.mcap_io import McapRecorder
+from drill_twin.nodes.parameters import NodeParameters
 from drill_twin.nodes.runtime import run_nodes
 
 __all__ = ['RecorderNode', 'installed_definition', 'main', 'offered_qos_yaml',
            'subscription_qos']
 
-_COMPRESSIONS = ('zstd', 'lz4', 'none')
 _U32_MASK = 0xFFFFFFFF
 
 
@@ -259,14 +258,24 @@ class _RawCallback:
 
 # ------------------------------------------------------------------------------ node
 
-def _descriptor(description: str, type_: Parameter.Type, *, lo: Any = None, hi: Any = None,
-                read_only: bool = True) -> ParameterDescriptor:
-    d = ParameterDescriptor(description=description, type=type_.value, read_only=read_only)
-    if lo is not None and type_ == Parameter.Type.DOUBLE:
-        d.floating_point_range = [FloatingPointRange(from_value=float(lo), to_value=float(hi))]
-    elif lo is not None:
-        d.integer_range = [IntegerRange(from_value=int(lo), to_value=int(hi), step=1)]
-    return d
+#: the recorder's parameters (all read-only: they take effect at start-up)
+RECORDER_PARAMETERS = {
+    'output': ('', param_metadata('-', desc='MCAP file to write (required)', read_only=True)),
+    'overwrite': (False, param_metadata('bool', desc='replace an existing output file',
+                                        read_only=True)),
+    'topics': ([], param_metadata('-', desc='topics to record (empty: every non-hidden topic)',
+                                  read_only=True)),
+    'exclude': ([], param_metadata('-', desc='topics never recorded', read_only=True)),
+    'flush_interval': (1.0, param_metadata(
+        's', 0.01, 3600.0, read_only=True,
+        desc='longest time a written message waits in memory before reaching the OS')),
+    'compression': ('zstd', param_metadata('-', desc='chunk compression', read_only=True,
+                                           choices=('zstd', 'lz4', 'none'))),
+    'discovery_period': (0.5, param_metadata('s', 0.01, 3600.0, read_only=True,
+                                             desc='topic discovery polling period')),
+    'queue_depth': (1000, param_metadata('messages', 1, 1_000_000, read_only=True,
+                                         desc='KEEP_LAST depth of each subscription')),
+}
 
 
 class RecorderNode(Node):
@@ -288,36 +297,11 @@ class RecorderNode(Node):
 
     def __init__(self, node_name: str = 'recorder', **kwargs: Any) -> None:
         super().__init__(node_name, **kwargs)
-        S, B = Parameter.Type.STRING, Parameter.Type.BOOL
-        SA, D = Parameter.Type.STRING_ARRAY, Parameter.Type.DOUBLE
-        self.declare_parameter('output', '', _descriptor('MCAP file to write (required)', S))
-        self.declare_parameter('overwrite', False,
-                               _descriptor('replace an existing output file', B))
-        # String arrays are declared by type: an empty list default would be typed as a
-        # byte array by rclpy. Unset reads as [] (get_parameter_or below).
-        self.declare_parameter('topics', SA, _descriptor(
-            'topics to record (empty: every non-hidden topic)', SA))
-        self.declare_parameter('exclude', SA, _descriptor('topics never recorded', SA))
-        self.declare_parameter('flush_interval', 1.0, _descriptor(
-            'longest time a written message waits in memory before reaching the OS, s',
-            D, lo=0.01, hi=3600.0))
-        self.declare_parameter('compression', 'zstd', _descriptor(
-            'chunk compression: zstd, lz4 or none', S))
-        self.declare_parameter('discovery_period', 0.5, _descriptor(
-            'topic discovery polling period, s', D, lo=0.01, hi=3600.0))
-        self.declare_parameter('queue_depth', 1000, _descriptor(
-            'KEEP_LAST depth of each subscription, messages', Parameter.Type.INTEGER,
-            lo=1, hi=1_000_000))
-
-        p = {name: self.get_parameter_or(name, Parameter(name, value=[])).value
-             for name in ('output', 'overwrite', 'topics', 'exclude', 'flush_interval',
-                          'compression', 'discovery_period', 'queue_depth')}
+        self.params = NodeParameters(self, sections=(), extras=RECORDER_PARAMETERS)
+        p = self.params.values
         if not p['output']:
             raise ConfigError("output = '' is invalid: the recorder needs an output path "
                               '(-p output:=FILE.mcap)')
-        if p['compression'] not in _COMPRESSIONS:
-            raise ConfigError(f'compression = {p["compression"]!r} is out of range: allowed '
-                              f'values {", ".join(_COMPRESSIONS)}')
         self.output = os.path.abspath(os.path.expanduser(p['output']))
         self._only = set(p['topics'])
         self._exclude = set(p['exclude'])
@@ -515,7 +499,7 @@ class RecorderNode(Node):
 def main(args: Optional[list] = None) -> int:
     """``recorder`` executable: record until SIGINT/SIGTERM, finish the file, return 0.
 
-    Runs through the package's shared runner (``nodes/_common.run_nodes``): option
+    Runs through the package's shared runner (``nodes/runtime.run_nodes``): option
     ``--executor {events,single,multi}`` (default ``events``, the recorder's choice from
     ``bench/bench_recorder.py``), SIGINT/SIGTERM stop the spin and :meth:`RecorderNode.close`
     finishes the file while the context is still valid; a bad parameter or an output that

@@ -40,17 +40,17 @@ from typing import Optional
 
 import rclpy
 import yaml
-from rclpy.exceptions import ParameterUninitializedException
 from rclpy.node import Node
-from rclpy.parameter import Parameter
 from rclpy.signals import SignalHandlerOptions
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rosgraph_msgs.msg import Clock
 from std_srvs.srv import SetBool
 
+from drill_twin.config import param_metadata
 from drill_twin.errors import DrillTwinError
 from drill_twin.recording.replay import ReplayOptions, Replayer, parse_remap
 from drill_twin.nodes._common import reliable, set_stamp
+from drill_twin.nodes.parameters import NodeParameters
 
 
 def qos_from_offer(text: str, default_depth: int = 1000) -> QoSProfile:
@@ -83,38 +83,48 @@ def _message_class(type_name: str):
     return getattr(module, name)
 
 
+#: the replay node's parameters (all read-only: they take effect at start-up)
+REPLAY_PARAMETERS = {
+    'file': ('', param_metadata('-', desc='.mcap file or rosbag2 bag directory (required)',
+                                read_only=True)),
+    'rate': (1.0, param_metadata('-', 0.0, 1000.0, lo_open=True, read_only=True,
+                                 desc='playback speed factor')),
+    'loop': (False, param_metadata('bool', desc='start again at the end', read_only=True)),
+    'start_offset': (0.0, param_metadata('s', 0.0, desc='skip the first seconds',
+                                         read_only=True)),
+    'duration': (0.0, param_metadata('s', 0.0, desc='play this long (0: to the end)',
+                                     read_only=True)),
+    'topics': ([], param_metadata('-', desc='recorded topics to play (empty: all)',
+                                  read_only=True)),
+    'exclude': ([], param_metadata('-', desc='recorded topics left out', read_only=True)),
+    'remap': ([], param_metadata('-', desc="'FROM:=TO': publish a recorded topic as another",
+                                 read_only=True)),
+    'clock': (False, param_metadata('bool', desc='publish /clock', read_only=True)),
+    'clock_period': (0.01, param_metadata('s', 0.0, lo_open=True, read_only=True,
+                                          desc='/clock interval in wall time')),
+    'timing': ('log', param_metadata('-', choices=('log', 'stamp'), read_only=True,
+                                     desc='schedule by log time or by header stamp')),
+    'start_paused': (False, param_metadata('bool', desc='start paused', read_only=True)),
+}
+
+
 class ReplayNode(Node):
     """Publishes a recording on schedule from a thread of its own (see module docstring)."""
 
-    def __init__(self, file: Optional[str] = None, **kwargs):
+    def __init__(self, **kwargs):
         super().__init__(kwargs.pop('node_name', 'replay'), **kwargs)
-        p = {
-            'file': file or '', 'rate': 1.0, 'loop': False, 'start_offset': 0.0,
-            'duration': 0.0, 'topics': Parameter.Type.STRING_ARRAY,
-            'exclude': Parameter.Type.STRING_ARRAY, 'remap': Parameter.Type.STRING_ARRAY,
-            'clock': False, 'clock_period': 0.01, 'timing': 'log', 'start_paused': False}
-        for name, default in p.items():
-            self.declare_parameter(name, default)
-        def g(name: str):
-            try:
-                return self.get_parameter(name)
-            except ParameterUninitializedException:   # an empty string array
-                return Parameter(name, Parameter.Type.STRING_ARRAY, [])
-
-        path = g('file').value
-        if not path:
+        self.params = NodeParameters(self, sections=(), extras=REPLAY_PARAMETERS)
+        p = self.params.values
+        if not p['file']:
             raise DrillTwinError('replay: parameter file is required (-p file:=run.mcap)')
-        topics = list(g('topics').value or []) or None
         options = ReplayOptions(
-            rate=float(g('rate').value), loop=bool(g('loop').value),
-            start_offset=float(g('start_offset').value),
-            duration=float(g('duration').value) or None, topics=topics,
-            exclude=tuple(g('exclude').value or ()),
-            remap=parse_remap(list(g('remap').value or [])), timing=g('timing').value,
-            clock_period=float(g('clock_period').value))
+            rate=p['rate'], loop=p['loop'], start_offset=p['start_offset'],
+            duration=p['duration'] or None, topics=p['topics'] or None,
+            exclude=tuple(p['exclude']), remap=parse_remap(p['remap']), timing=p['timing'],
+            clock_period=p['clock_period'])
         self._clock_pub = self.create_publisher(Clock, '/clock', reliable(10)) \
-            if g('clock').value else None
-        self.replayer = Replayer(path, options, self._publish,
+            if p['clock'] else None
+        self.replayer = Replayer(p['file'], options, self._publish,
                                  clock=self._publish_clock if self._clock_pub else None)
         self._pubs = {}
         for topic, (type_name, qos_text) in self.replayer.channels.items():
@@ -125,14 +135,14 @@ class ReplayNode(Node):
                                           'not replayed')
                 continue
             self._pubs[topic] = self.create_publisher(cls, topic, qos_from_offer(qos_text))
-        if g('start_paused').value:
+        if p['start_paused']:
             self.replayer.pause()
         self.create_service(SetBool, '/replay/pause', self._on_pause)
         self.finished = threading.Event()
         self.error: Optional[BaseException] = None
         self._thread = threading.Thread(target=self._run, name='replay', daemon=True)
         self.get_logger().info(
-            f'replaying {path}: {len(self._pubs)} topics, rate {options.rate:g}'
+            f'replaying {p["file"]}: {len(self._pubs)} topics, rate {options.rate:g}'
             + (', loop' if options.loop else '') + (', /clock' if self._clock_pub else ''))
 
     def start(self) -> None:

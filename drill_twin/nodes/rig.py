@@ -15,7 +15,7 @@ from drill_twin.contract import ROTOR_JOINTS, STATOR_FRAME
 from drill_twin.model.rotor import Outputs
 from drill_twin.model.physics import OUT_NAMES
 from drill_twin.nodes._common import STATE_QOS, split_stamps, stream_qos
-from drill_twin.nodes._model_node import ModelNode
+from drill_twin.nodes.model_node import ModelNode
 from drill_twin.nodes.runtime import run_nodes
 
 #: column labels of /rig/samples (dim[1].label, comma-separated)
@@ -94,7 +94,7 @@ class RigNode(ModelNode):
     """Virtual drill-string rig: the model forced by the measured drive motion.
 
     Integrates the modified Jeffcott rotor at ``sensors.rate`` in prescribed-drive mode,
-    the drive speed taken from ``/drive/state`` (see :mod:`drill_twin.nodes._model_node`
+    the drive speed taken from ``/drive/state`` (see :mod:`drill_twin.nodes.model_node`
     for pacing, drive timeout and backlog handling).
 
     Subscribes
@@ -115,7 +115,7 @@ class RigNode(ModelNode):
         units. The sensor nodes and the drive (for its effort) consume it.
     rig/performance : diagnostic_msgs/DiagnosticArray, 1 Hz
         As ``twin/performance`` (levels, counters; drive-stream, catch-up and divergence
-        policies: :mod:`drill_twin.nodes._model_node`).
+        policies: :mod:`drill_twin.nodes.model_node`).
     Services: rig/reset (std_srvs/Trigger) restarts the model from its initial state.
 
     Parameters

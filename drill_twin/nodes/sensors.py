@@ -18,7 +18,7 @@ from drill_twin.contract import UNUSED_COVARIANCE, accel_covariance
 from drill_twin.model.rotor import Outputs
 from drill_twin.model.sensors import Accelerometer, StrainGauge
 from drill_twin.nodes._common import STATE_QOS, split_stamps, stream_qos
-from drill_twin.nodes._params import NodeParameters
+from drill_twin.nodes.parameters import NodeParameters
 from drill_twin.nodes.rig import parse_samples
 from drill_twin.nodes.runtime import run_nodes
 

@@ -9,7 +9,7 @@ Safety behaviour, in one place:
   disabled or e-stopped (logged with the running count; the state is unchanged); another
   message type on ``drive/command`` never matches (DDS type check); wrong-typed, unset or
   out-of-range parameter updates are refused naming the key, and so is switching
-  ``use_sim_time`` while running (:mod:`drill_twin.nodes._params`);
+  ``use_sim_time`` while running (:mod:`drill_twin.nodes.parameters`);
 * speed and acceleration limits hold whatever it is sent: the setpoint is rate limited,
   the first-order motor cannot accelerate faster than its reference (core/drive.py);
 * command watchdog, *on by default* (3 s): the drive ramps to zero when no command has
@@ -38,12 +38,13 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64, Float64MultiArray
 from std_srvs.srv import SetBool, Trigger
 
+from drill_twin.config import param_metadata
 from drill_twin.contract import DRIVE_JOINT
 from drill_twin.model.drive import DriveController
 from drill_twin.errors import CommandRejected
 from drill_twin.nodes._common import COMMAND_QOS, STATE_QOS, set_stamp
 from drill_twin.nodes.runtime import run_nodes
-from drill_twin.nodes._params import NodeParameters, extra
+from drill_twin.nodes.parameters import NodeParameters
 
 #: the effort falls back to 0 when the rig's sample bus is older than this
 EFFORT_TIMEOUT_NS = 500_000_000
@@ -51,15 +52,17 @@ DRIVE_KEYS = ('drive.max_speed', 'drive.max_acceleration', 'drive.time_constant'
 #: default command watchdog, s (see the module docstring)
 WATCHDOG_DEFAULT = 3.0
 DRIVE_EXTRAS = {
-    'watchdog_timeout': extra(WATCHDOG_DEFAULT, 's', 0.0, 60.0,
-                              desc='target -> 0 if no command is accepted for this long '
-                                   '(0: watchdog off)'),
-    'stop_timeout': extra(5.0, 's', 0.0, 600.0, lo_open=True,
-                          desc='longest controlled stop at shutdown; then the drive halts'),
-    'publish_rate': extra(100.0, 'Hz', 1.0, 1000.0, read_only=True,
-                          desc='/drive/state rate (also the control-loop step rate)'),
-    'enabled_on_start': extra(False, 'bool', read_only=True,
-                              desc='enable the drive at start-up'),
+    'watchdog_timeout': (WATCHDOG_DEFAULT, param_metadata(
+        's', 0.0, 60.0, desc='target -> 0 if no command is accepted for this long '
+        '(0: watchdog off)')),
+    'stop_timeout': (5.0, param_metadata(
+        's', 0.0, 600.0, lo_open=True,
+        desc='longest controlled stop at shutdown; then the drive halts')),
+    'publish_rate': (100.0, param_metadata(
+        'Hz', 1.0, 1000.0, read_only=True,
+        desc='/drive/state rate (also the control-loop step rate)')),
+    'enabled_on_start': (False, param_metadata('bool', read_only=True,
+                                               desc='enable the drive at start-up')),
 }
 
 

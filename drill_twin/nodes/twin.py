@@ -11,12 +11,12 @@ import numpy as np
 from geometry_msgs.msg import WrenchStamped
 from sensor_msgs.msg import Imu, JointState
 
+from drill_twin.config import param_metadata
 from drill_twin.contract import STATOR_FRAME, UNUSED_COVARIANCE, accel_covariance
 from drill_twin.model.rotor import Outputs
 from drill_twin.model.sensors import true_acceleration
 from drill_twin.nodes._common import split_stamps, stream_qos
-from drill_twin.nodes._model_node import ModelNode
-from drill_twin.nodes._params import extra
+from drill_twin.nodes.model_node import ModelNode
 from drill_twin.nodes.rig import publish_rotor_states, rotor_state_message
 from drill_twin.nodes.runtime import run_nodes
 
@@ -78,7 +78,7 @@ class TwinNode(ModelNode):
         (and drive_dropped_<reason>), drive_stale_events, drive_interval_worst_s,
         drive_speed_rad_s, drive_stale; level ERROR after a divergence, WARN on a stale
         drive, dropped drive samples, backlog skips or falling behind (policies:
-        :mod:`drill_twin.nodes._model_node`).
+        :mod:`drill_twin.nodes.model_node`).
     Services: twin/reset (std_srvs/Trigger) restarts the model at the current drive state.
 
     Parameters
@@ -94,9 +94,9 @@ class TwinNode(ModelNode):
 
     def __init__(self, **kwargs: Any):
         # 0 stands for the DAQ rate: a default cannot depend on another parameter
-        super().__init__('twin', extras={'publish_rate': extra(
-            0.0, 'Hz', 0.0, 20000.0,
-            desc='twin output rate (0: the DAQ rate sensors.rate); decimates the samples')},
+        super().__init__('twin', extras={'publish_rate': (0.0, param_metadata(
+            'Hz', 0.0, 20000.0,
+            desc='twin output rate (0: the DAQ rate sensors.rate); decimates the samples'))},
             **kwargs)
         qos = stream_qos(self.rate)
         self._state_pub = self.create_publisher(JointState, 'twin/state', qos)

@@ -76,21 +76,23 @@ from rclpy.node import Node
 from sensor_msgs.msg import JointState
 from std_srvs.srv import Trigger
 
-from drill_twin.config import parameter_specs
+from drill_twin.config import param_metadata, parameter_specs
 from drill_twin.contract import DRIVE_JOINT
 from drill_twin.model.drive import DriveTrack
-from drill_twin.model.rotor import Model, ModelDivergedError, Outputs, substeps
-from drill_twin.model.physics import COL, initial_state, pack_params
+from drill_twin.model.rotor import Model, ModelDivergedError, Outputs
 from drill_twin.nodes._common import NS_PER_S, STATE_QOS, reliable, stamp_ns
-from drill_twin.nodes._params import NodeParameters, extra
+from drill_twin.nodes.parameters import NodeParameters
 
 MODEL_EXTRAS = {
-    'tick_rate': extra(50.0, 'Hz', 1.0, 1000.0, read_only=True,
-                       desc='model timer rate; each tick integrates the samples due'),
-    'drive_timeout': extra(0.5, 's', 0.0, 60.0, lo_open=True,
-                           desc='after this long without /drive/state, hold the last speed'),
-    'max_backlog': extra(1.0, 's', 0.0, 60.0, lo_open=True,
-                         desc='a backlog longer than this is skipped, not replayed'),
+    'tick_rate': (50.0, param_metadata(
+        'Hz', 1.0, 1000.0, read_only=True,
+        desc='model timer rate; each tick integrates the samples due')),
+    'drive_timeout': (0.5, param_metadata(
+        's', 0.0, 60.0, lo_open=True,
+        desc='after this long without /drive/state, hold the last speed')),
+    'max_backlog': (1.0, param_metadata(
+        's', 0.0, 60.0, lo_open=True,
+        desc='a backlog longer than this is skipped, not replayed')),
 }
 #: a rotor centre beyond this many radial clearances from the axis counts as diverged
 RUNAWAY_CLEARANCES = 10.0
@@ -182,9 +184,7 @@ class ModelNode(Node):
 
     def _on_params(self, changed: dict[str, Any]) -> None:
         self.cfg = self.params.config()
-        self.model.cfg = self.cfg
-        self.model.params = pack_params(self.cfg, prescribed=True)
-        self.model.nsub, self.model.h = substeps(self.model.sample_dt, self.cfg.solver.dt)
+        self.model.reconfigure(self.cfg)
         self.get_logger().info(f'parameters updated: {changed}')
 
     # -- drive ----------------------------------------------------------------------------
@@ -224,7 +224,7 @@ class ModelNode(Node):
     @property
     def drive_speed(self) -> float:
         """Drive speed at the newest integrated sample, in rad/s."""
-        return float(self.model.state[7])
+        return self.model.drive_speed
 
     @property
     def model_time_ns(self) -> int | None:
@@ -251,9 +251,7 @@ class ModelNode(Node):
         t_ns = self.sample_time(k)
         omega = float(self.track.omega_at(np.array([t_ns]))[0]) if len(self.track) else 0.0
         phi = self.track.phi_at(t_ns) if len(self.track) else 0.0
-        s = initial_state(self.cfg, omega)
-        s[2] = s[6] = phi
-        self.model.reset(state=s)
+        self.model.reset(omega0=omega, angle=phi)
         self._started = True
         self._k = k
 
@@ -275,22 +273,19 @@ class ModelNode(Node):
                     f'clearances ({bound:.4g} m)')
         return None
 
-    def _rest_state(self, before: np.ndarray) -> np.ndarray:
-        """Rotor centred and untwisted, turning with the drive (angle, speed of ``before``)."""
-        phi, omega = float(before[6]), float(before[7])
+    def _drive_before(self) -> tuple[float, float]:
+        """Drive angle and speed of the model state, or of the track if not finite."""
+        phi, omega = self.model.drive_angle, self.model.drive_speed
         if not (math.isfinite(phi) and math.isfinite(omega)):
             t_ns = self.sample_time(self._k)
             phi = self.track.phi_at(t_ns) if len(self.track) else 0.0
             omega = float(self.track.omega_at(np.array([t_ns]))[0]) if len(self.track) \
                 else 0.0
-        s = np.zeros(8)
-        s[COL['beta']] = s[COL['phi']] = phi
-        s[COL['betadot']] = s[COL['omega_d']] = omega
-        return s
+        return phi, omega
 
     def _advance(self, n: int, omega: np.ndarray) -> Outputs | None:
         """Integrate ``n`` samples; on a divergence re-initialise at rest and retry once."""
-        before = self.model.state.copy()
+        before = self._drive_before()
         for _ in range(2):
             try:
                 out = self.model.advance(n, omega)
@@ -310,8 +305,8 @@ class ModelNode(Node):
                 f'{self.sample_time(self._k)} ns: block discarded, model re-initialised at '
                 f'rest at the drive angle and speed ({st.diverged} so far)',
                 throttle_duration_sec=2.0)
-            self.model.reset(state=self._rest_state(before))
-            before = self.model.state.copy()
+            self.model.reset_at_rest(*before)
+            before = self._drive_before()
         return None
 
     # -- pacing ---------------------------------------------------------------------------
