@@ -44,7 +44,7 @@ def main(argv=None):
         from drill_twin.cli.main import main as cli_main
     from drill_twin.recording.dataset import load_recording
     from drill_twin.analysis.figures import make_figures
-    from drill_twin.recording.mcap_io import summary
+    from drill_twin.recording.summary import summary
     from drill_twin.analysis.report import process, write_report
 
     warnings.simplefilter('ignore')

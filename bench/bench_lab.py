@@ -54,7 +54,8 @@ def main() -> int:
     from rclpy.experimental import EventsExecutor
     from rclpy.qos import QoSProfile, ReliabilityPolicy
 
-    from drill_twin.recording.mcap_io import iter_messages, summary
+    from drill_twin.recording.reader import iter_messages
+    from drill_twin.recording.summary import summary
 
     tmp = Path(tempfile.mkdtemp(prefix='bench_lab_'))
     rec = tmp / 'lab.mcap'

@@ -22,7 +22,6 @@ from pathlib import Path
 
 from mcap.opcode import Opcode
 from mcap.writer import Writer
-from mcap_ros2._dynamic import serialize_dynamic
 import numpy as np
 import pytest
 from scipy.io import savemat
@@ -31,8 +30,12 @@ from drill_twin.cli.main import main
 from drill_twin.contract import msgdefs
 from drill_twin.recording.dataset import DatasetWarning, load_recording
 from drill_twin.errors import RecordingError
-from drill_twin.recording.mcap_io import (iter_messages, iter_raw, McapRecorder, qos_profile_yaml,
-                                     RecordingWarning, summary)
+from drill_twin.contract.qos import qos_profile_yaml
+from drill_twin.recording import cdr
+from drill_twin.recording.format import RecordingWarning
+from drill_twin.recording.reader import iter_messages, iter_raw
+from drill_twin.recording.summary import summary
+from drill_twin.recording.writer import McapRecorder
 from drill_twin.recording.replay import Replayer, ReplayOptions
 
 CALL_LIMIT_S = 60.0
@@ -114,7 +117,7 @@ def records(data: bytes) -> list[tuple[int, int, int]]:
 
 
 def encode(type_name: str, msg: dict) -> bytes:
-    return serialize_dynamic(type_name, msgdefs.schema_text(type_name))[type_name](msg)
+    return cdr.encoder(type_name)(msg)
 
 
 def imu_bytes(n: int) -> list[bytes]:

@@ -33,7 +33,9 @@ import pytest
 from drill_twin.cli.main import main
 from drill_twin.recording.dataset import load_recording
 from drill_twin.errors import DrillTwinError
-from drill_twin.recording.mcap_io import iter_messages, iter_raw, RecordingWarning, summary
+from drill_twin.recording.format import RecordingWarning
+from drill_twin.recording.reader import iter_messages, iter_raw
+from drill_twin.recording.summary import summary
 from drill_twin.recording.replay import Replayer, ReplayOptions
 
 #: Wall-time bound of one reader call, s (they take 0.01-1 s; a hang is forever).

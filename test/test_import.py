@@ -7,7 +7,7 @@ import pytest
 from scipy.io import savemat
 
 from drill_twin.cli.main import main
-from drill_twin.recording.mcap_io import iter_messages
+from drill_twin.recording.reader import iter_messages
 
 ROOT = Path(__file__).resolve().parents[1]
 EX = ROOT / 'examples'

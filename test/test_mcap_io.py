@@ -29,9 +29,13 @@ import yaml
 
 from drill_twin.contract import msgdefs
 from drill_twin.errors import RecordingError
-from drill_twin.recording.mcap_io import (
-    iter_messages, McapRecorder, ns_to_stamp, qos_profile_yaml, RecordingWarning, recover,
-    stamp_to_ns, summary)
+from drill_twin.contract.qos import qos_profile_yaml
+from drill_twin.contract.stamps import stamp_dict, stamp_to_ns
+from drill_twin.recording.format import RecordingWarning
+from drill_twin.recording.reader import iter_messages
+from drill_twin.recording.recover import recover
+from drill_twin.recording.summary import summary
+from drill_twin.recording.writer import McapRecorder
 
 T0 = 1_700_000_000_123_456_789  # ns since the epoch
 ROOT = Path(__file__).resolve().parents[1]
@@ -120,7 +124,7 @@ def write_series(path: Path, n: int = 300, **kwargs) -> list[tuple[int, float]]:
         for i in range(n):
             t = T0 + i * 10_000_000
             rec.write('/drive/command', {'data': i * 0.5}, t, t - 1000)
-            rec.write('/drive/state', {'header': {'stamp': ns_to_stamp(t)},
+            rec.write('/drive/state', {'header': {'stamp': stamp_dict(t)},
                                        'name': ['top_drive'], 'position': [i * 0.01],
                                        'velocity': [5.236], 'effort': [0.1]}, t)
             written.append((t, i * 0.5))
@@ -181,8 +185,9 @@ def test_unknown_type_is_rejected_with_the_supported_list():
 
 
 def test_core_recording_modules_do_not_import_ros():
-    for name in ('recording/mcap_io.py', 'contract/msgdefs.py'):
-        tree = ast.parse((ROOT / 'drill_twin' / name).read_text())
+    paths = sorted((ROOT / 'drill_twin' / 'recording').glob('*.py'))
+    for name in paths + [ROOT / 'drill_twin' / 'contract' / 'msgdefs.py']:
+        tree = ast.parse(name.read_text())
         for node in ast.walk(tree):
             mods = ([a.name for a in node.names] if isinstance(node, ast.Import)
                     else [node.module or ''] if isinstance(node, ast.ImportFrom) else [])
@@ -384,8 +389,8 @@ def test_times_must_be_integer_nanoseconds(tmp_path):
             rec.write('/drive/command', {'data': 1.0}, -1)
         rec.write('/drive/command', {'data': 1.0}, np.int64(T0))
         assert rec.message_counts == {'/drive/command': 1}
-    assert stamp_to_ns(ns_to_stamp(T0)) == T0
-    assert ns_to_stamp(-1) == {'sec': -1, 'nanosec': 999_999_999}
+    assert stamp_to_ns(stamp_dict(T0)) == T0
+    assert stamp_dict(-1) == {'sec': -1, 'nanosec': 999_999_999}
 
 
 def test_add_channel_is_idempotent_per_topic(tmp_path):
@@ -462,7 +467,7 @@ def test_chunk_is_flushed_to_disk_after_flush_interval(tmp_path):
 
 _CHILD = """
 import sys, time
-from drill_twin.recording.mcap_io import McapRecorder
+from drill_twin.recording.writer import McapRecorder
 rec = McapRecorder(sys.argv[1], flush_interval_s=0.5)
 rec.add_channel('/drive/command', 'std_msgs/msg/Float64')
 period, i = 1.0 / 200.0, 0

@@ -33,7 +33,8 @@ from sensor_msgs.msg import Imu, JointState  # noqa: E402
 from std_msgs.msg import Float64  # noqa: E402
 
 from drill_twin.errors import ConfigError, RecordingError  # noqa: E402
-from drill_twin.recording.mcap_io import iter_messages, summary  # noqa: E402
+from drill_twin.recording.reader import iter_messages  # noqa: E402
+from drill_twin.recording.summary import summary  # noqa: E402
 from drill_twin.nodes.recorder import (  # noqa: E402
     installed_definition, offered_qos_yaml, RecorderNode, subscription_qos)
 

@@ -8,7 +8,8 @@ import pytest
 
 from drill_twin.cli.main import main
 from drill_twin.errors import ConfigError
-from drill_twin.recording.mcap_io import RecordingWarning, summary
+from drill_twin.recording.format import RecordingWarning
+from drill_twin.recording.summary import summary
 from drill_twin.recording.replay import Replayer, ReplayOptions, parse_remap
 
 from conftest import spin_until
@@ -83,7 +84,8 @@ def test_loop_plays_again(recording):
 
 def test_timing_by_header_stamp(tmp_path, recording):
     """A recording whose log times lag the stamps by a jittery delay replays on the stamps."""
-    from drill_twin.recording.mcap_io import McapRecorder, iter_raw
+    from drill_twin.recording.reader import iter_raw
+    from drill_twin.recording.writer import McapRecorder
     out = tmp_path / 'jitter.mcap'
     rng = np.random.default_rng(0)
     with McapRecorder(out) as rec:
@@ -92,7 +94,7 @@ def test_timing_by_header_stamp(tmp_path, recording):
                                                             None, None):
             rec.write_raw(topic, data, log + int(rng.uniform(0, 20e6)), pub)
     _, stats, got = _replay(out, timing='stamp', duration=1.0)
-    from drill_twin.recording.mcap_io import header_stamp_ns
+    from drill_twin.recording.cdr import header_stamp_ns
     stamps = [header_stamp_ns(d) for _, _, d in got]
     assert stamps == sorted(stamps)                            # published in stamp order
     t = np.array([w for _, w, _ in got])
@@ -170,7 +172,7 @@ def test_record_replay_rerecord_keeps_messages_and_timing(lab, recording, tmp_pa
     """Replay into the live recorder: every message comes back, with its spacing."""
     from rclpy.parameter import Parameter
 
-    from drill_twin.recording.mcap_io import iter_raw
+    from drill_twin.recording.reader import iter_raw
     from drill_twin.nodes.recorder import RecorderNode
     from drill_twin.nodes.replay import ReplayNode
     topics = ['/rig/accel', '/rig/truth', '/drive/state', '/drive/command']

@@ -88,7 +88,7 @@ class Probe:
         from std_msgs.msg import Float64
         from std_srvs.srv import SetBool
 
-        from drill_twin.recording.mcap_io import header_stamp_ns
+        from drill_twin.recording.cdr import header_stamp_ns
         from drill_twin.nodes._common import COMMAND_QOS
         from drill_twin.nodes.runtime import make_executor
 

@@ -20,7 +20,7 @@ JOIN_ALLOWANCE_S = 1.0
 
 def read_recording(path: Path) -> tuple[dict[str, tuple[array, array]], list[str]]:
     """topic -> (log times, publish times) of every readable message; warnings."""
-    from drill_twin.recording.mcap_io import iter_raw
+    from drill_twin.recording.reader import iter_raw
     out: dict[str, tuple[array, array]] = {}
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter('always')
@@ -81,7 +81,7 @@ def compare(probe: Probe, recorded: dict, topics: list[str], t_end_ns: int,
 
 def recording_info(path: Path) -> tuple[Optional[dict], str]:
     from drill_twin.errors import RecordingError
-    from drill_twin.recording.mcap_io import summary
+    from drill_twin.recording.summary import summary
     try:
         with warnings.catch_warnings():
             warnings.simplefilter('ignore')

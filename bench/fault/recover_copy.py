@@ -7,7 +7,8 @@ import sys
 import warnings
 
 from drill_twin.errors import RecordingError
-from drill_twin.recording.mcap_io import recover, summary
+from drill_twin.recording.recover import recover
+from drill_twin.recording.summary import summary
 
 with warnings.catch_warnings(record=True) as w:
     warnings.simplefilter('always')

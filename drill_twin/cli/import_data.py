@@ -20,7 +20,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 def cmd_import(args: argparse.Namespace) -> int:
     from drill_twin.recording.importer import import_file, load_mapping, prepare
-    from drill_twin.recording.mcap_io import McapRecorder
+    from drill_twin.recording.writer import McapRecorder
     mapping = load_mapping(args.mapping)
     prepared = prepare(args.file, mapping)           # every check before the file opens
     with McapRecorder(args.out, overwrite=args.overwrite, flush_interval_s=None) as rec:

@@ -226,7 +226,7 @@ def _run_replay(args) -> dict:
     import rclpy
     from rclpy.parameter import Parameter
 
-    from drill_twin.recording.mcap_io import summary
+    from drill_twin.recording.summary import summary
     from drill_twin.nodes.runtime import make_executor
     from drill_twin.nodes.operator import PerformanceMonitor
     from drill_twin.nodes.replay import ReplayNode

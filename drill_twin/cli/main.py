@@ -98,7 +98,7 @@ def _add_simulate(sub: argparse._SubParsersAction) -> None:
 
 def cmd_simulate(args: argparse.Namespace) -> int:
     from drill_twin.cli.progress import ProgressBar
-    from drill_twin.recording.mcap_io import McapRecorder
+    from drill_twin.recording.writer import McapRecorder
     from drill_twin.studies.simulate import default_start_ns, run_simulation
 
     from drill_twin.studies.simulate import check_profile
@@ -121,7 +121,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 
 def print_recording_summary(path: str) -> None:
     """Per-topic type, count and rate of a recording, as a table."""
-    from drill_twin.recording.mcap_io import summary
+    from drill_twin.recording.summary import summary
     info = summary(path)
     print(f'{"topic":<22} {"type":<32} {"count":>8} {"rate_hz":>9}')
     for topic, t in info['topics'].items():

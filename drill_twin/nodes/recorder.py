@@ -89,7 +89,7 @@ import yaml
 from drill_twin.config import param_metadata
 from drill_twin.contract import msgdefs
 from drill_twin.errors import ConfigError, RecordingError
-from drill_twin.recording.mcap_io import McapRecorder
+from drill_twin.recording.writer import McapRecorder
 from drill_twin.nodes.parameters import NodeParameters
 from drill_twin.nodes.runtime import run_nodes
 

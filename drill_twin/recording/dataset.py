@@ -1,73 +1,32 @@
-"""Recordings as NumPy arrays: one :class:`Stream` of named columns per topic.
+"""Recordings as NumPy arrays: one :class:`Stream` of named SI columns per topic.
 
-:func:`load_recording` reads any ROS 2 MCAP file that follows the interface contract
-(DESIGN.md section 4) -- written by ``drill-twin simulate``, by the live recorder or by
-rosbag2 -- through :func:`drill_twin.recording.mcap_io.iter_messages` and returns a
-:class:`Recording`.
-
-Columns per topic (SI units):
-
-=====================================  ==========================================
-topic (type)                           columns
-=====================================  ==========================================
-/rig/accel, /twin/accel (Imu)          ``ax``, ``ay``, ``az`` (m/s**2)
-/rig/torque (WrenchStamped)            ``fx``, ``fy``, ``fz`` (N), ``tx``, ``ty``,
-/twin/mud_force, /twin/contact_force   ``tz`` (N*m)
-/rig/truth, /twin/state (JointState)   ``x``, ``y`` (m), ``twist`` (rad), ``xd``,
-                                       ``yd`` (m/s), ``twist_rate`` (rad/s) and the
-                                       efforts ``contact_fx``, ``contact_fy`` (N),
-                                       ``shaft_torque`` (N*m)
-/drive/state (JointState)              ``phi`` (rad), ``omega`` (rad/s), ``effort``
-                                       (reaction torque, N*m)
-/drive/command (Float64)               ``command`` (rad/s)
-=====================================  ==========================================
-
-JointState columns are found by joint name, so the order of the joints in the message
-does not matter; a joint of another name ``j`` gives ``j.position``, ``j.velocity`` and
-``j.effort``; a field a message leaves empty is NaN.
-
-Time is integer nanoseconds. Each stream takes its times from the header stamps when the
-type has a header and every stamp is set (non-zero), otherwise from the log (receive)
-time. Log times are put on the stamp clock with the median ``stamp - log`` offset of the
-stamped topics (0 for ``simulate`` files; a few ms of latency live; large when the nodes
-ran on simulated time), so every stream of a recording shares one time base.
-:attr:`Recording.t0_ns` is the recording start on that clock.
-
-Windows (``start_s``, ``end_s``) are seconds from the recording start -- the log time of
-its first message, as ``ros2 bag play --start-offset`` counts -- and select messages by
-log time, exactly.
-
-Sampling: the rate of a stream is ``1 / median(diff(t))``, robust against the odd late or
-missing sample. A stream is flagged ``irregular`` when it has gaps (intervals above 1.5
-median intervals), jitter (median absolute deviation of the intervals above 1 % of the
-median), or out-of-order or duplicate stamps (sorted and dropped, with a warning).
-:meth:`Stream.uniform` resamples such a stream onto a uniform grid for the filters.
-
-Missing topics are not an error: they are listed in :attr:`Recording.missing`, and a
-missing rig topic (``EXPECTED_TOPICS``) is named in a :class:`DatasetWarning`; analysis
-works on what is there.
+:func:`load_recording` reads a contract recording (``drill-twin simulate``, the live
+recorder, rosbag2; a file or a bag directory) into a :class:`Recording`. Column names
+per type are in :mod:`drill_twin.recording.extract`; times are integer ns on the header
+stamp clock; sampling gaps, jitter and reordering are measured and flagged.
 """
 from __future__ import annotations
 
-from array import array
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 import math
 import os
-from typing import Any, Callable, Optional, Union
+from typing import Any, Optional
 import warnings
 
 import numpy as np
 from numpy.typing import NDArray
 
-from drill_twin.contract import DRIVE_JOINT, ROTOR_JOINTS, TOPICS
+from drill_twin.contract import TOPICS
+from drill_twin.contract.stamps import seconds_to_ns
 from drill_twin.errors import AnalysisError
-from drill_twin.recording.mcap_io import iter_messages, iter_raw, resolve_recording, summary
+from drill_twin.recording.extract import DatasetWarning, JOINT_COLUMNS, read_decoded, read_raw
+from drill_twin.recording.format import PathLike
+from drill_twin.recording.reader import resolve_recording
+from drill_twin.recording.summary import summary
 
 __all__ = ['DatasetWarning', 'Recording', 'Stream', 'load_recording', 'JOINT_COLUMNS',
            'GAP_FACTOR', 'JITTER_LIMIT', 'EXPECTED_TOPICS']
-
-PathLike = Union[str, 'os.PathLike[str]']
 
 #: An interval longer than this many median intervals is a gap (a lost sample or more).
 GAP_FACTOR = 1.5
@@ -80,22 +39,6 @@ CLOCK_MISMATCH_NS = 1_000_000_000
 #: Topics every rig recording should have; a missing one draws a warning (the others --
 #: ground truth, twin, model forces, commands -- are optional and only listed).
 EXPECTED_TOPICS = ('/drive/state', '/rig/accel', '/rig/torque')
-#: Column names of the contract joints: joint -> (position, velocity, effort) column.
-JOINT_COLUMNS: dict[str, tuple[str, str, str]] = {
-    ROTOR_JOINTS[0]: ('x', 'xd', 'contact_fx'),
-    ROTOR_JOINTS[1]: ('y', 'yd', 'contact_fy'),
-    ROTOR_JOINTS[2]: ('twist', 'twist_rate', 'shaft_torque'),
-    DRIVE_JOINT: ('phi', 'omega', 'effort'),
-}
-_JOINT_FIELDS = ('position', 'velocity', 'effort')
-_STAMPED = ('sensor_msgs/msg/Imu', 'sensor_msgs/msg/JointState',
-            'geometry_msgs/msg/WrenchStamped', 'geometry_msgs/msg/Vector3Stamped',
-            'geometry_msgs/msg/PointStamped')
-
-
-class DatasetWarning(UserWarning):
-    """A recording was loaded with something missing or odd (topic, gap, clock)."""
-
 
 FloatArray = NDArray[np.float64]
 
@@ -288,295 +231,6 @@ class Recording:
                 'topics': {t: s.describe() for t, s in self.streams.items()}}
 
 
-# --------------------------------------------------------------------------- extraction
-
-class _Collector:
-    """Accumulates one topic's rows; the column layout depends on the message type."""
-
-    def __init__(self, topic: str, type_name: str) -> None:
-        self.topic = topic
-        self.type_name = type_name
-        self.stamps: list[int] = []
-        self.logs: list[int] = []
-        self.rows: list[Any] = []
-        self.frame_id: Optional[str] = None
-        self.stamped = type_name in _STAMPED
-        self.names: list[str] = []
-        self._joint_maps: dict[tuple[str, ...], list[tuple[str, int, int]]] = {}
-        self.extract = self._pick_extractor(type_name)
-
-    def _pick_extractor(self, type_name: str) -> Optional[Callable[[Any], Any]]:
-        if type_name == 'sensor_msgs/msg/Imu':
-            self.names = ['ax', 'ay', 'az']
-            return _imu_row
-        if type_name == 'geometry_msgs/msg/WrenchStamped':
-            self.names = ['fx', 'fy', 'fz', 'tx', 'ty', 'tz']
-            return _wrench_row
-        if type_name in ('geometry_msgs/msg/Vector3Stamped',):
-            self.names = ['x', 'y', 'z']
-            return lambda m: (m.vector.x, m.vector.y, m.vector.z)
-        if type_name in ('geometry_msgs/msg/PointStamped',):
-            self.names = ['x', 'y', 'z']
-            return lambda m: (m.point.x, m.point.y, m.point.z)
-        if type_name == 'std_msgs/msg/Float64':
-            self.names = ['command' if self.topic == '/drive/command' else 'value']
-            return lambda m: (m.data,)
-        if type_name == 'sensor_msgs/msg/JointState':
-            return self._joint_row
-        return None
-
-    def add(self, msg: Any, log_ns: int) -> None:
-        row = self.extract(msg)
-        self.rows.append(row)
-        self.logs.append(log_ns)
-        if self.stamped:
-            header = msg.header
-            stamp = header.stamp
-            self.stamps.append(stamp.sec * 1_000_000_000 + stamp.nanosec)
-            if self.frame_id is None:
-                self.frame_id = header.frame_id
-
-    def _joint_row(self, msg: Any) -> list[float]:
-        key = tuple(msg.name)
-        mapping = self._joint_maps.get(key)
-        if mapping is None:
-            mapping = []
-            for k, fname in enumerate(_JOINT_FIELDS):
-                for i, joint in enumerate(key):
-                    named = JOINT_COLUMNS.get(joint)
-                    col = named[k] if named else f'{joint}.{fname}'
-                    if col not in self.names:
-                        self.names.append(col)
-                    mapping.append((fname, i, self.names.index(col)))
-            self._joint_maps[key] = mapping
-        row = [math.nan] * len(self.names)
-        fields = {f: getattr(msg, f) for f in _JOINT_FIELDS}
-        for fname, i, col in mapping:
-            values = fields[fname]
-            if i < len(values):
-                row[col] = values[i]
-        return row
-
-    def finish(self) -> tuple[NDArray[np.int64], NDArray[np.int64], dict[str, FloatArray]]:
-        n_cols = len(self.names)
-        try:
-            data = np.array(self.rows, dtype=np.float64).reshape(len(self.rows), n_cols)
-        except ValueError:  # JointState rows written before a new joint appeared
-            data = np.full((len(self.rows), n_cols), np.nan)
-            for k, row in enumerate(self.rows):
-                data[k, :len(row)] = row
-        stamps = np.array(self.stamps if self.stamped else self.logs, dtype=np.int64)
-        logs = np.array(self.logs, dtype=np.int64)
-        cols = {name: np.ascontiguousarray(data[:, j]) for j, name in enumerate(self.names)}
-        return stamps, logs, cols
-
-
-def _imu_row(m: Any) -> tuple[float, float, float]:
-    a = m.linear_acceleration
-    return a.x, a.y, a.z
-
-
-def _wrench_row(m: Any) -> tuple[float, ...]:
-    f, t = m.wrench.force, m.wrench.torque
-    return f.x, f.y, f.z, t.x, t.y, t.z
-
-
-# --------------------------------------------------------------------------- fast path
-
-class _Layout:
-    """Byte layout of one CDR message, taken from the first message of a topic.
-
-    Every later message is accepted if it has the same length and the same bytes in
-    ``check`` (frame id, joint names); its ``keep`` ranges are appended to a buffer that is
-    turned into columns at the end with NumPy. ``columns`` maps a column name to a byte
-    offset in the kept row (a little-endian float64).
-    """
-
-    __slots__ = ('length', 'check', 'ref', 'keep', 'columns', 'stamped', 'frame_id',
-                 'counts', 'names')
-
-    def __init__(self) -> None:
-        self.length = 0
-        self.check = (0, 0)
-        self.ref = b''
-        self.keep: list[tuple[int, int]] = []
-        self.columns: dict[str, int] = {}
-        self.stamped = False
-        self.frame_id = ''
-        self.counts: list[tuple[int, bytes]] = []   # (row offset, bytes) to verify
-        self.names: list[str] = []
-
-
-def _u32(data: bytes, pos: int) -> int:
-    return int.from_bytes(data[pos:pos + 4], 'little')
-
-
-def _align(rel: int, n: int) -> int:
-    return rel + (-rel % n)
-
-
-def _layout(type_name: str, topic: str, data: bytes) -> Optional[_Layout]:
-    """Layout of a little-endian plain-CDR message, or None (then the decoder is used).
-
-    CDR offsets count from the end of the 4-byte encapsulation header; primitives are
-    aligned to their size; strings and sequences are a uint32 count, then the elements.
-    The parse must consume the message up to at most 3 bytes of end padding, else None.
-    """
-    if len(data) < 12 or data[0] != 0 or data[1] != 1:       # CDR_LE only
-        return None
-    lay = _Layout()
-    lay.length = len(data)
-    body = len(data) - 4
-
-    def end_ok(rel: int) -> bool:
-        return 0 <= body - rel <= 3
-
-    if type_name == 'std_msgs/msg/Float64':
-        if not end_ok(8):
-            return None
-        lay.keep = [(4, 12)]
-        lay.columns = {'command' if topic == '/drive/command' else 'value': 0}
-        return lay
-    if type_name not in ('sensor_msgs/msg/Imu', 'geometry_msgs/msg/WrenchStamped',
-                         'sensor_msgs/msg/JointState'):
-        return None
-    n_frame = _u32(data, 12)
-    rel = 12 + n_frame                     # after header.frame_id
-    if n_frame < 1 or rel > body:
-        return None
-    lay.stamped = True
-    lay.frame_id = data[16:16 + n_frame - 1].decode('utf-8', 'replace')
-    if type_name == 'sensor_msgs/msg/Imu':
-        p = _align(rel, 8)
-        if not end_ok(p + 296):
-            return None
-        lay.check = (12, 4 + rel)
-        lay.keep = [(4, 12), (4 + p + 200, 4 + p + 224)]
-        lay.columns = {'ax': 8, 'ay': 16, 'az': 24}
-    elif type_name == 'geometry_msgs/msg/WrenchStamped':
-        p = _align(rel, 8)
-        if not end_ok(p + 48):
-            return None
-        lay.check = (12, 4 + rel)
-        lay.keep = [(4, 12), (4 + p, 4 + p + 48)]
-        lay.columns = {k: 8 + 8 * i for i, k in enumerate(('fx', 'fy', 'fz', 'tx', 'ty', 'tz'))}
-    else:
-        rel = _align(rel, 4)
-        n_names = _u32(data, 4 + rel)
-        rel += 4
-        names = []
-        for _ in range(n_names):
-            rel = _align(rel, 4)
-            if rel + 4 > body:
-                return None
-            n = _u32(data, 4 + rel)
-            names.append(data[4 + rel + 4:4 + rel + 3 + n].decode('utf-8', 'replace'))
-            rel += 4 + n
-        lay.check = (12, 4 + _align(rel, 4))
-        start = _align(rel, 4)
-        offsets: dict[str, list[int]] = {}
-        for fname in _JOINT_FIELDS:
-            rel = _align(rel, 4)
-            if rel + 4 > body:
-                return None
-            count = _u32(data, 4 + rel)
-            lay.counts.append((8 + rel - start, data[4 + rel:4 + rel + 4]))
-            rel += 4
-            if count:
-                rel = _align(rel, 8)
-            offsets[fname] = [8 + rel - start + 8 * i for i in range(count)]
-            rel += 8 * count
-        if not end_ok(rel):
-            return None
-        lay.keep = [(4, 12), (4 + start, 4 + rel)]
-        for k, fname in enumerate(_JOINT_FIELDS):
-            for i, joint in enumerate(names):
-                named = JOINT_COLUMNS.get(joint)
-                col = named[k] if named else f'{joint}.{fname}'
-                if col not in lay.names:
-                    lay.names.append(col)
-                if i < len(offsets[fname]):
-                    lay.columns[col] = offsets[fname][i]
-        lay.columns = {c: lay.columns.get(c, -1) for c in lay.names}
-    lay.ref = data[lay.check[0]:lay.check[1]]
-    return lay
-
-
-class _RawCollector:
-    """One topic read as raw CDR bytes through a :class:`_Layout` (see :func:`_layout`)."""
-
-    def __init__(self, topic: str, type_name: str, first: bytes) -> None:
-        self.topic = topic
-        self.type_name = type_name
-        self.layout = _layout(type_name, topic, first)
-        self.ok = self.layout is not None
-        self.buf = bytearray()
-        self.logs = array('q')       # int64 log times, 8 bytes each (a list takes ~36)
-        if self.ok:
-            self.stamped = self.layout.stamped
-            self.frame_id = self.layout.frame_id
-
-    def add(self, data: bytes, log_ns: int) -> None:
-        lay = self.layout
-        lo, hi = lay.check
-        if len(data) != lay.length or data[lo:hi] != lay.ref:
-            self.ok = False          # layout changed: this topic goes through the decoder
-            self.buf, self.logs = bytearray(), array('q')
-            return
-        for a, b in lay.keep:
-            self.buf += data[a:b]
-        self.logs.append(log_ns)
-
-    def finish(self) -> tuple[NDArray[np.int64], NDArray[np.int64], dict[str, FloatArray]]:
-        lay = self.layout
-        n = len(self.logs)
-        width = sum(b - a for a, b in lay.keep)
-        rows = np.frombuffer(bytes(self.buf), dtype=np.uint8).reshape(n, width)
-        logs = np.frombuffer(self.logs, dtype=np.int64).copy()
-        if lay.stamped:
-            words = np.ascontiguousarray(rows[:, :8])
-            stamps = (words[:, :4].copy().view('<i4')[:, 0].astype(np.int64) * 1_000_000_000
-                      + words[:, 4:].copy().view('<u4')[:, 0].astype(np.int64))
-        else:
-            stamps = logs
-        cols = {}
-        for name, off in lay.columns.items():
-            if off < 0:
-                cols[name] = np.full(n, np.nan)
-            else:
-                cols[name] = np.ascontiguousarray(rows[:, off:off + 8]).view('<f8')[:, 0].copy()
-        return stamps, logs, cols
-
-    def counts_ok(self) -> bool:
-        """True if every message has the first one's sequence lengths (JointState)."""
-        lay = self.layout
-        if not lay.counts or not self.logs:
-            return True
-        width = sum(b - a for a, b in lay.keep)
-        rows = np.frombuffer(bytes(self.buf), dtype=np.uint8).reshape(len(self.logs), width)
-        return all(bool((rows[:, off:off + 4] == np.frombuffer(ref, np.uint8)).all())
-                   for off, ref in lay.counts)
-
-
-def _read_fast(files: list[str], wanted: list[str], start_ns: Optional[int],
-               end_ns: Optional[int]) -> dict[str, Any]:
-    """Read the wanted topics as raw bytes; topics the fast path cannot take are decoded."""
-    raws: dict[str, _RawCollector] = {}
-    for f in files:
-        for topic, type_name, log_ns, _, data, _ in iter_raw(f, wanted, start_ns, end_ns):
-            rc = raws.get(topic)
-            if rc is None:
-                rc = raws[topic] = _RawCollector(topic, type_name, data)
-            if rc.ok:
-                rc.add(data, log_ns)
-    collectors: dict[str, Any] = {t: rc for t, rc in raws.items() if rc.ok and rc.counts_ok()}
-    slow = [t for t in raws if t not in collectors]
-    if slow:
-        for f in files:
-            _read(f, slow, start_ns, end_ns, collectors)
-    return collectors
-
-
 # --------------------------------------------------------------------------- loading
 
 def _check_window(start_s: Optional[float], end_s: Optional[float]) -> None:
@@ -627,31 +281,6 @@ def _order(t: NDArray[np.int64], cols: dict[str, FloatArray]
     return t, cols, reordered, n_dup
 
 
-def _read(path: PathLike, wanted: list[str], start_ns: Optional[int],
-          end_ns: Optional[int], collectors: dict[str, _Collector]) -> None:
-    """Decode the wanted topics of one MCAP file into ``collectors``."""
-    skipped: set[str] = set()
-    messages: Iterator[tuple] = iter_messages(path, topics=wanted, start_ns=start_ns,
-                                              end_ns=end_ns)
-    for topic, type_name, log_ns, _, msg in messages:
-        col = collectors.get(topic)
-        if col is None:
-            if topic in skipped:
-                continue
-            col = _Collector(topic, type_name)
-            if col.extract is None:
-                skipped.add(topic)
-                _warn_list(None, f'{topic}: type {type_name} is not one the loader reads; '
-                           'skipped')
-                continue
-            collectors[topic] = col
-        try:
-            col.add(msg, log_ns)
-        except AttributeError as exc:
-            raise AnalysisError(f'{path}: a {type_name} message on {topic} lacks a field '
-                                f'({exc})') from None
-
-
 def _warn_list(sink: Optional[list[str]], message: str) -> None:
     warnings.warn(DatasetWarning(message), stacklevel=3)
     if sink is not None:
@@ -675,7 +304,7 @@ def load_recording(path: PathLike, start_s: Optional[float] = None,
         Topics to load (default: every contract topic, ``contract.TOPICS``).
     fast : bool, optional
         Read Imu, WrenchStamped, JointState and Float64 messages straight from their CDR
-        bytes (:func:`~drill_twin.recording.mcap_io.iter_raw`, ~2x faster than decoding; a
+        bytes (:func:`~drill_twin.recording.reader.iter_raw`, ~2x faster than decoding; a
         topic whose layout changes, or is not little-endian plain CDR, falls back to the
         decoder). False decodes every message with ``mcap_ros2`` (for cross-checks).
 
@@ -695,8 +324,16 @@ def load_recording(path: PathLike, start_s: Optional[float] = None,
     DatasetWarning
         Missing contract topics, irregular or gappy streams, disagreeing clocks.
     RecordingWarning
-        (From :mod:`~drill_twin.recording.mcap_io`) the file is unfinished or damaged and was
+        (From :mod:`~drill_twin.recording.reader`) the file is unfinished or damaged and was
         read in part.
+
+    Notes
+    -----
+    A stream's times are its header stamps when the type has a header and every stamp is
+    set, else its log times moved onto the stamp clock by the median ``stamp - log`` offset
+    of the stamped topics, so all streams share one time base. The rate is ``1 / median
+    interval``; gaps (> ``GAP_FACTOR`` intervals), jitter (> ``JITTER_LIMIT``) and
+    out-of-order or duplicate stamps (sorted; duplicates dropped) flag a stream irregular.
     """
     _check_window(start_s, end_s)
     path = os.fspath(path)
@@ -718,15 +355,15 @@ def load_recording(path: PathLike, start_s: Optional[float] = None,
         if w1 <= w0 and not (w0 == 0.0 and duration_s == 0.0):
             raise AnalysisError(f'empty time window: the recording is {duration_s:.3f} s long, '
                                 f'the window starts at {w0:g} s')
-        start_ns = None if start_s is None else t_first + round(w0 * 1e9)
+        start_ns = None if start_s is None else t_first + seconds_to_ns(w0)
         # end is exclusive in iter_messages: keep the last message of the recording
-        end_ns = None if end_s is None or end_s > duration_s else t_first + round(w1 * 1e9)
+        end_ns = None if end_s is None or end_s > duration_s else t_first + seconds_to_ns(w1)
         if fast:
-            collectors = _read_fast(files, wanted, start_ns, end_ns)
+            collectors = read_raw(files, wanted, start_ns, end_ns)
         else:
             collectors = {}
             for f in files:
-                _read(f, wanted, start_ns, end_ns, collectors)
+                read_decoded(f, wanted, start_ns, end_ns, collectors)
     for w in caught:
         text = str(w.message)
         if text not in log:

@@ -22,8 +22,11 @@ from typing import Callable, Optional, Sequence
 
 import numpy as np
 
+from drill_twin.contract.stamps import seconds_to_ns
 from drill_twin.errors import ConfigError, RecordingError
-from drill_twin.recording.mcap_io import header_stamp_ns, iter_raw, resolve_recording, summary
+from drill_twin.recording.cdr import has_header, header_stamp_ns
+from drill_twin.recording.reader import iter_raw, resolve_recording
+from drill_twin.recording.summary import summary
 
 #: With timing='stamp', messages are reordered by stamp within this much recording time.
 REORDER_NS = 500_000_000
@@ -140,9 +143,9 @@ class Replayer:
                     self.channels[self.out_name(topic)] = (
                         t['type'], t.get('offered_qos_profiles') or '')
         o = options
-        self.window_start = self.start_ns + int(round(o.start_offset * 1e9))
+        self.window_start = self.start_ns + seconds_to_ns(o.start_offset)
         self.window_end = (self.end_ns + 1 if o.duration is None
-                           else self.window_start + int(round(o.duration * 1e9)))
+                           else self.window_start + seconds_to_ns(o.duration))
         if self.window_start > self.end_ns:
             raise ConfigError(f'start_offset = {o.start_offset:g} s is past the end of the '
                               f'recording ({(self.end_ns - self.start_ns) * 1e-9:.3f} s long)')
@@ -271,7 +274,7 @@ class Replayer:
             if not stamp:
                 yield topic, type_name, log_ns, data
                 continue
-            t = header_stamp_ns(data) if _has_header(type_name) else None
+            t = header_stamp_ns(data) if has_header(type_name) else None
             heapq.heappush(heap, (log_ns if t is None else t, seq, topic, type_name, data))
             seq += 1
             while heap and heap[0][0] <= log_ns - REORDER_NS:
@@ -321,14 +324,3 @@ class Replayer:
             return self.stats
         finally:
             self.stats.wall_s = time.monotonic() - began
-
-
-_HEADER_TYPES = {'sensor_msgs/msg/Imu', 'sensor_msgs/msg/JointState',
-                 'geometry_msgs/msg/WrenchStamped', 'geometry_msgs/msg/Vector3Stamped',
-                 'geometry_msgs/msg/PointStamped', 'geometry_msgs/msg/PoseStamped',
-                 'diagnostic_msgs/msg/DiagnosticArray'}
-
-
-def _has_header(type_name: str) -> bool:
-    """Types whose first field is std_msgs/Header (stamp readable without decoding)."""
-    return type_name in _HEADER_TYPES

@@ -1,0 +1,336 @@
+"""Reading recordings: through mcap's index when the file is sound, else by a linear scan.
+
+mcap's ``SeekingReader`` reads finished files. A file without a usable summary (killed,
+truncated, or with a damaged footer or summary) is scanned here record by record: what is
+readable is returned, damaged records are skipped, and a :class:`RecordingWarning` says
+so (mcap's ``StreamReader`` stops at the first bad record). The scan stops at the Data
+End record, so the summary section is never taken for data.
+"""
+from __future__ import annotations
+
+from collections.abc import Iterable, Iterator, Mapping
+import contextlib
+import io
+import os
+import struct
+from typing import Any, BinaryIO, Optional
+import zlib
+
+from mcap.data_stream import ReadDataStream
+from mcap.opcode import Opcode
+from mcap.reader import SeekingReader
+from mcap.records import Channel, Chunk, Message, Metadata, Schema
+from mcap.stream_reader import breakup_chunk
+from mcap_ros2.decoder import DecoderFactory
+import yaml
+
+from drill_twin.errors import RecordingError
+from drill_twin.recording.format import FOOTER_LEN, MAGIC, PathLike, warn_partial
+
+__all__ = ['Source', 'iter_messages', 'iter_raw', 'records', 'resolve_recording', 'scan']
+
+
+class Source:
+    """An opened, profile-checked MCAP file and its summary (None if unfinished/damaged)."""
+
+    def __init__(self, path: PathLike) -> None:
+        self.path = os.fspath(path)
+        try:
+            self.file: BinaryIO = open(self.path, 'rb')
+        except OSError as exc:
+            raise RecordingError(
+                f'cannot open recording {self.path!r}: {exc.strerror or exc}') from None
+        #: why a finished file's summary is not used (None: sound, or no footer at all)
+        self.damage: Optional[str] = None
+        try:
+            self.size = os.fstat(self.file.fileno()).st_size
+            self._check_header()
+            self.summary = self._read_summary()
+        except BaseException:
+            self.file.close()
+            raise
+
+    def _check_header(self) -> None:
+        head = self.file.read(8 + 9)
+        if len(head) < 8 or head[:8] != MAGIC:
+            raise RecordingError(f'{self.path!r} is not an MCAP file (it does not start '
+                                 'with the MCAP magic bytes)')
+        if len(head) < 17 or head[8] != Opcode.HEADER:
+            raise RecordingError(f'{self.path!r} is an MCAP file without a readable header '
+                                 'record')
+        (length,) = struct.unpack('<Q', head[9:17])
+        if length > self.size - 17:
+            raise RecordingError(f'{self.path!r} is an MCAP file cut off inside its header '
+                                 f'record ({self.size} bytes; it was truncated)')
+        body = self.file.read(length)
+        try:
+            stream = ReadDataStream(io.BytesIO(body))
+            self.profile = stream.read_prefixed_string()
+            self.library = stream.read_prefixed_string()
+        except Exception:
+            raise RecordingError(f'{self.path!r} is an MCAP file with a damaged header '
+                                 'record')
+        if self.profile != 'ros2':
+            raise RecordingError(f'{self.path!r} is an MCAP file with profile '
+                                 f"{self.profile!r}, not 'ros2'")
+        self.data_start = 17 + length
+
+    def _read_summary(self):
+        """Return mcap's Summary if the footer and summary are sound, else None.
+
+        A file that has the closing magic but an unusable footer or summary gets a
+        :attr:`damage` reason (the linear read then warns); a file without one (unfinished
+        or truncated) does not: the linear scan says where it ends.
+        """
+        if self.size < self.data_start + FOOTER_LEN + 8:
+            return None
+        self.file.seek(self.size - FOOTER_LEN - 8)
+        tail = self.file.read(FOOTER_LEN + 8)
+        if tail[-8:] != MAGIC:
+            return None
+        end = self.size - FOOTER_LEN - 8
+        if tail[:9] != struct.pack('<BQ', Opcode.FOOTER, 20):
+            return self._damaged('its footer record is damaged')
+        summary_start, _, summary_crc = struct.unpack('<QQI', tail[9:FOOTER_LEN])
+        if summary_start == 0:
+            return self._damaged('it has no summary section')
+        if not self.data_start <= summary_start <= end:
+            return self._damaged(f'its footer points at byte {summary_start}, outside the '
+                                 'file')
+        if summary_crc:  # CRC32 of the summary section and the footer up to the CRC
+            self.file.seek(summary_start)
+            if zlib.crc32(self.file.read(self.size - 8 - 4 - summary_start)) != summary_crc:
+                return self._damaged('its summary section fails its CRC')
+        try:
+            self.file.seek(0)
+            reader = SeekingReader(self.file, record_size_limit=self.size)
+            result = reader.get_summary()
+        except Exception as exc:
+            return self._damaged(f'its summary section is unreadable ({type(exc).__name__})')
+        if result is None or result.statistics is None:
+            return self._damaged('its summary section has no statistics')
+        for index in result.chunk_indexes:
+            if index.chunk_start_offset + index.chunk_length > summary_start:
+                return self._damaged('its chunk index points past the data section')
+        return result
+
+    def _damaged(self, reason: str) -> None:
+        self.damage = reason
+        return None
+
+    def close(self) -> None:
+        self.file.close()
+
+
+def scan(src: Source) -> Iterator[Any]:
+    """Yield Schema, Channel, Message and Metadata records in file order, without an index.
+
+    Stops at the footer or at the first record that runs past the end of the file; skips
+    (with a warning) records that are framed correctly but fail to parse or fail their CRC.
+    """
+    f, size = src.file, src.size
+    pos = src.data_start
+    if src.damage:
+        warn_partial(f'{src.path}: the recording is finished but {src.damage}; it is read '
+                     'linearly, skipping damaged records (recover() rewrites the index)')
+    f.seek(pos)
+    while True:
+        head = f.read(9)
+        if len(head) < 9:
+            warn_partial(f'{src.path}: the recording ends at byte {pos} without a summary '
+                         'or footer (it was not finished: killed, crashed or truncated); the '
+                         'messages up to there were read, use recover() to index them')
+            return
+        opcode, length = struct.unpack('<BQ', head)
+        if length > size - pos - 9:
+            warn_partial(f'{src.path}: the record at byte {pos} is cut off ({length} bytes '
+                         f'announced, {size - pos - 9} left); the recording was truncated, the '
+                         'messages before it were read, use recover() to index them')
+            return
+        body = f.read(length)
+        start, pos = pos, pos + 9 + length
+        if opcode in (Opcode.FOOTER, Opcode.DATA_END):  # the summary section is no data
+            if src.summary is None and not src.damage:
+                warn_partial(f'{src.path}: the summary section after byte {start} is cut off '
+                             'or unreadable (the file was truncated); the data section was '
+                             'read to its end, use recover() to index it')
+            return
+        try:
+            stream = ReadDataStream(io.BytesIO(body))
+            if opcode == Opcode.CHUNK:
+                yield from breakup_chunk(Chunk.read(stream), validate_crc=True)
+            elif opcode == Opcode.MESSAGE:
+                yield Message.read(stream, length)
+            elif opcode == Opcode.SCHEMA:
+                yield Schema.read(stream)
+            elif opcode == Opcode.CHANNEL:
+                yield Channel.read(stream)
+            elif opcode == Opcode.METADATA:
+                yield Metadata.read(stream)
+        except Exception as exc:
+            warn_partial(f'{src.path}: skipped a damaged record (opcode {opcode}) at byte '
+                         f'{start}: {type(exc).__name__}: {exc}')
+
+
+def records(src: Source, topics: Optional[Iterable[str]], start_ns: Optional[int],
+            end_ns: Optional[int], linear: bool = False) -> Iterator[tuple]:
+    """Yield (schema, channel, message) with ``start_ns <= log_time < end_ns``.
+
+    Through the index (log-time order) when the file has one and ``linear`` is False,
+    otherwise by a linear scan in file order that skips damaged records.
+    """
+    wanted = None if topics is None else set([topics] if isinstance(topics, str) else topics)
+    if src.summary is not None and not linear:
+        src.file.seek(0)
+        reader = SeekingReader(src.file, validate_crcs=True, record_size_limit=src.size)
+        try:
+            yield from reader.iter_messages(wanted, log_time_order=True, starting_at=start_ns,
+                                            ending_before=end_ns)
+        except Exception as exc:
+            raise RecordingError(
+                f'{src.path}: damaged data in an indexed recording ({type(exc).__name__}: '
+                f'{exc}); recover() copies out what is readable') from exc
+        return
+    schemas: dict[int, Schema] = {}
+    channels: dict[int, Channel] = {}
+    orphans: set[int] = set()
+    for record in scan(src):
+        if isinstance(record, Schema):
+            schemas[record.id] = record
+        elif isinstance(record, Channel):
+            channels[record.id] = record
+        elif isinstance(record, Message):
+            channel = channels.get(record.channel_id)
+            if channel is None:
+                if record.channel_id not in orphans:
+                    orphans.add(record.channel_id)
+                    warn_partial(f'{src.path}: messages of channel {record.channel_id} skipped '
+                                 '(its channel record was lost)')
+                continue
+            if wanted is not None and channel.topic not in wanted:
+                continue
+            if start_ns is not None and record.log_time < start_ns:
+                continue
+            if end_ns is not None and record.log_time >= end_ns:
+                continue
+            yield schemas.get(channel.schema_id), channel, record
+
+
+def iter_messages(path: PathLike, topics: Optional[Iterable[str]] = None,
+                  start_ns: Optional[int] = None,
+                  end_ns: Optional[int] = None) -> Iterator[tuple[str, str, int, int, Any]]:
+    """Yield ``(topic, type_name, log_time_ns, publish_time_ns, msg)`` from a recording.
+
+    Indexed files are read in log-time order through their index. Unfinished or damaged
+    files are read linearly in file order (a :class:`RecordingWarning` says so) and yield
+    every message that is still readable. ``msg`` is decoded with ``mcap_ros2`` (objects
+    with the message fields as attributes).
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+        The ``.mcap`` file.
+    topics : iterable of str, optional
+        Only these topics.
+    start_ns, end_ns : int, optional
+        Only messages with ``start_ns <= log_time < end_ns``, in ns.
+
+    Raises
+    ------
+    RecordingError
+        Not an MCAP file, profile other than ``ros2``, unreadable file, or damage inside
+        an indexed file.
+    """
+    src = Source(path)
+    factory = DecoderFactory()
+    decoders: dict[int, Any] = {}
+    try:
+        for schema, channel, message in records(src, topics, start_ns, end_ns):
+            decoder = decoders.get(channel.id)
+            if decoder is None:
+                said = io.StringIO()  # the vendored rosidl parser prints its complaints
+                try:
+                    with contextlib.redirect_stderr(said):
+                        decoder = factory.decoder_for(channel.message_encoding, schema)
+                except Exception as exc:
+                    detail = ' '.join(said.getvalue().split())[:200]
+                    raise RecordingError(
+                        f'{src.path}: cannot parse the schema of {channel.topic!r}: '
+                        f'{type(exc).__name__}: {exc}' + (f' ({detail})' if detail else '')
+                    ) from exc
+                if decoder is None:
+                    warn_partial(f'{src.path}: topic {channel.topic!r} is skipped: it is not CDR '
+                                 'with a ros2msg schema')
+                    decoder = False
+                decoders[channel.id] = decoder
+            if decoder is False:
+                continue
+            try:
+                msg = decoder(message.data)
+            except Exception as exc:
+                raise RecordingError(
+                    f'{src.path}: cannot decode a {schema.name} message on {channel.topic!r} '
+                    f'at log time {message.log_time} ns: {type(exc).__name__}: {exc}') from exc
+            yield channel.topic, schema.name, message.log_time, message.publish_time, msg
+    finally:
+        src.close()
+
+
+def resolve_recording(path: PathLike) -> list[str]:
+    """The MCAP files of a recording: a bare ``.mcap``, or a rosbag2 bag directory.
+
+    For a directory, the files listed in its ``metadata.yaml``
+    (``rosbag2_bagfile_information.relative_file_paths``) in order, or else every
+    ``*.mcap`` in it, sorted.
+    """
+    path = os.fspath(path)
+    if not os.path.isdir(path):
+        return [path]
+    meta = os.path.join(path, 'metadata.yaml')
+    files: list[str] = []
+    if os.path.exists(meta):
+        try:
+            with open(meta, encoding='utf-8') as f:
+                tree = yaml.safe_load(f)
+        except (OSError, UnicodeDecodeError, yaml.YAMLError) as exc:
+            detail = ' '.join(str(exc).split())  # YAML errors span lines
+            raise RecordingError(f'{meta}: unreadable bag metadata ({detail})') from None
+        info = (tree or {}).get('rosbag2_bagfile_information', {}) \
+            if isinstance(tree, dict) or tree is None else None
+        if not isinstance(info, dict):
+            raise RecordingError(f'{meta}: not rosbag2 bag metadata (no '
+                                 'rosbag2_bagfile_information mapping)')
+        if info.get('storage_identifier', 'mcap') != 'mcap':
+            raise RecordingError(f'{path}: bag storage {info.get("storage_identifier")!r} '
+                                 "is not supported (only 'mcap')")
+        listed = info.get('relative_file_paths') or []
+        if not isinstance(listed, list) or not all(isinstance(p, str) for p in listed):
+            raise RecordingError(f'{meta}: relative_file_paths must be a list of file names, '
+                                 f'got {listed!r:.100}')
+        files = [os.path.join(path, p) for p in listed]
+    if not files:
+        files = sorted(os.path.join(path, p) for p in os.listdir(path) if p.endswith('.mcap'))
+    if not files:
+        raise RecordingError(f'{path}: a directory without .mcap files or metadata.yaml')
+    return files
+
+
+def iter_raw(path: PathLike, topics: Optional[Iterable[str]] = None,
+             start_ns: Optional[int] = None, end_ns: Optional[int] = None
+             ) -> Iterator[tuple[str, str, int, int, bytes, Mapping[str, str]]]:
+    """Yield ``(topic, type_name, log_time_ns, publish_time_ns, cdr_bytes, channel_metadata)``.
+
+    Like :func:`iter_messages` (same order, filters and damage handling) but without
+    decoding: what a replay republishes as it was recorded. ``path`` may also be a rosbag2
+    bag directory (its files are read one after the other).
+    """
+    for file in resolve_recording(path):
+        src = Source(file)
+        try:
+            for schema, channel, message in records(src, topics, start_ns, end_ns):
+                if channel.message_encoding != 'cdr' or schema is None:
+                    continue
+                yield (channel.topic, schema.name, message.log_time, message.publish_time,
+                       bytes(message.data), channel.metadata)
+        finally:
+            src.close()

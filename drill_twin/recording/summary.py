@@ -1,0 +1,124 @@
+"""What a recording holds, without decoding it: topics, counts, times, rates, chunks."""
+from __future__ import annotations
+
+import struct
+from typing import Optional
+
+from mcap.data_stream import ReadDataStream
+from mcap.opcode import Opcode
+from mcap.records import Channel, Message, MessageIndex, Schema
+
+from drill_twin.errors import RecordingError
+from drill_twin.recording.format import PathLike
+from drill_twin.recording.reader import scan, Source
+
+__all__ = ['summary']
+
+
+def _rate(count: int, first: Optional[int], last: Optional[int]) -> Optional[float]:
+    if count < 2 or first is None or last is None or last <= first:
+        return None
+    return (count - 1) / ((last - first) * 1e-9)
+
+
+def summary(path: PathLike) -> dict:
+    """Describe a recording without decoding its messages.
+
+    Returns
+    -------
+    dict
+        ``path``, ``profile``, ``library``, ``indexed`` (False for unfinished/damaged files,
+        which are scanned with a :class:`~drill_twin.recording.format.RecordingWarning`),
+        ``message_count``, ``start_ns``, ``end_ns``, ``duration_ns``, ``duration_s``,
+        ``chunk_count``, ``compression`` (chunk compressions used) and ``topics``: per
+        topic ``type``,
+        ``count``, ``start_ns``, ``end_ns``, ``rate_hz`` (mean rate, (n - 1) / span, in Hz;
+        None below two messages) and ``offered_qos_profiles`` (YAML string).
+    """
+    src = Source(path)
+    try:
+        stats: dict[int, list] = {}  # channel id -> [count, first, last]
+        channels: dict[int, Channel] = {}
+        schemas: dict[int, Schema] = {}
+        compression: set[str] = set()
+        chunk_count = 0
+        if src.summary is not None:
+            channels, schemas = dict(src.summary.channels), dict(src.summary.schemas)
+            chunk_count = len(src.summary.chunk_indexes)
+            try:
+                for index in src.summary.chunk_indexes:
+                    compression.add(index.compression or 'none')
+                    for channel_id, offset in index.message_index_offsets.items():
+                        src.file.seek(offset + 9)
+                        index_record = MessageIndex.read(ReadDataStream(src.file))
+                        times = [t for t, _ in index_record.records]
+                        entry = stats.setdefault(channel_id, [0, None, None])
+                        entry[0] += len(times)
+                        if times:
+                            lo, hi = min(times), max(times)
+                            entry[1] = lo if entry[1] is None else min(entry[1], lo)
+                            entry[2] = hi if entry[2] is None else max(entry[2], hi)
+            except Exception as exc:
+                raise RecordingError(f'{src.path}: damaged message index ({exc}); recover() '
+                                     'rewrites the file') from exc
+            for channel_id, count in src.summary.statistics.channel_message_counts.items():
+                stats.setdefault(channel_id, [count, None, None])[0] = count
+        else:
+            for record in scan(src):
+                if isinstance(record, Schema):
+                    schemas[record.id] = record
+                elif isinstance(record, Channel):
+                    channels[record.id] = record
+                elif isinstance(record, Message) and record.channel_id in channels:
+                    entry = stats.setdefault(record.channel_id, [0, None, None])
+                    entry[0] += 1
+                    t = record.log_time
+                    entry[1] = t if entry[1] is None else min(entry[1], t)
+                    entry[2] = t if entry[2] is None else max(entry[2], t)
+            src.file.seek(src.data_start)
+            chunk_count, compression = _count_chunks(src)
+        topics = {}
+        for channel_id, channel in channels.items():
+            count, first, last = stats.get(channel_id, [0, None, None])
+            schema = schemas.get(channel.schema_id)
+            topics[channel.topic] = {
+                'type': schema.name if schema else '', 'count': count,
+                'start_ns': first, 'end_ns': last, 'rate_hz': _rate(count, first, last),
+                'offered_qos_profiles': channel.metadata.get('offered_qos_profiles', '')}
+        firsts = [v['start_ns'] for v in topics.values() if v['start_ns'] is not None]
+        lasts = [v['end_ns'] for v in topics.values() if v['end_ns'] is not None]
+        start = min(firsts) if firsts else None
+        end = max(lasts) if lasts else None
+        if src.summary is not None and src.summary.statistics.message_count:
+            start = src.summary.statistics.message_start_time
+            end = src.summary.statistics.message_end_time
+        duration = end - start if start is not None else 0
+        return {'path': src.path, 'profile': src.profile, 'library': src.library,
+                'indexed': src.summary is not None,
+                'message_count': sum(v['count'] for v in topics.values()),
+                'start_ns': start, 'end_ns': end, 'duration_ns': duration,
+                'duration_s': duration * 1e-9, 'chunk_count': chunk_count,
+                'compression': sorted(compression), 'topics': topics}
+    finally:
+        src.close()
+
+
+def _count_chunks(src: Source) -> tuple[int, set[str]]:
+    """Count the complete chunk records of an unindexed file and their compressions."""
+    count, kinds, pos = 0, set(), src.data_start
+    while pos + 9 <= src.size:
+        src.file.seek(pos)
+        head = src.file.read(9)
+        if len(head) < 9:  # the file shrank while it was read
+            break
+        opcode, length = struct.unpack('<BQ', head)
+        if length > src.size - pos - 9 or opcode in (Opcode.FOOTER, Opcode.DATA_END):
+            break
+        if opcode == Opcode.CHUNK and length >= 8 + 8 + 8 + 4 + 4:
+            src.file.seek(pos + 9 + 8 + 8 + 8 + 4)
+            (n,) = struct.unpack('<I', src.file.read(4))
+            if n <= length - (8 + 8 + 8 + 4 + 4):
+                kinds.add(src.file.read(n).decode('utf-8', 'replace') or 'none')
+                count += 1
+        pos += 9 + length
+    return count, kinds
