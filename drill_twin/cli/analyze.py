@@ -16,8 +16,6 @@ from __future__ import annotations
 import argparse
 import math
 from pathlib import Path
-import sys
-import warnings
 
 __all__ = ['add_parser', 'cmd_analyze']
 
@@ -33,8 +31,8 @@ def _seconds(text: str) -> float:
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
-    from drill_twin.cli.main import positive_float as _positive
     """Register ``analyze`` with the ``drill-twin`` subcommand parser."""
+    from drill_twin.cli.main import positive_float as _positive
     p = sub.add_parser(
         'analyze', help='orbit, spectra and forces of a recording (paper processing)',
         description='Analyse a ROS 2 MCAP recording as in the paper: 3rd-order Butterworth '
@@ -61,15 +59,12 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=cmd_analyze)
 
 
-def _warning_printer(message, category, filename, lineno, file=None, line=None) -> None:
-    print(f'drill-twin analyze: warning: {message}', file=sys.stderr)
-
-
 def cmd_analyze(args: argparse.Namespace) -> int:
     """Run the analysis; package errors propagate to ``cli.main`` (exit status 2)."""
     from drill_twin.analysis.offline import process
     from drill_twin.analysis.report import format_text_summary, write_report
     from drill_twin.analysis.run import AnalysisSettings
+    from drill_twin.cli.progress import warnings_as_lines
     from drill_twin.errors import AnalysisError
     from drill_twin.recording.dataset import load_recording
 
@@ -82,14 +77,9 @@ def cmd_analyze(args: argparse.Namespace) -> int:
     if out.exists() and not out.is_dir():     # before minutes of loading, not after
         raise AnalysisError(f'output {args.out!r} exists and is not a directory')
     runs = []
-    previous = warnings.showwarning
-    warnings.showwarning = _warning_printer
-    try:
+    with warnings_as_lines('drill-twin analyze'):
         for path in [args.file] + ([args.compare] if args.compare else []):
-            rec = load_recording(path, args.start, args.end)
-            runs.append(process(rec, settings))
-    finally:
-        warnings.showwarning = previous
+            runs.append(process(load_recording(path, args.start, args.end), settings))
     doc = write_report(args.out, runs)
     print(format_text_summary(doc))
     return 0

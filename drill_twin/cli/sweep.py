@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
 
 
@@ -41,24 +40,16 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 def cmd_sweep(args: argparse.Namespace) -> int:
     from drill_twin.cli.main import config_from_args
+    from drill_twin.cli.progress import ProgressBar
     from drill_twin.studies.sweep import SweepSettings, expand_grid, run_sweep
     cfg = config_from_args(args)
     settings = SweepSettings(args.duration, args.transient, args.rate)
     keys, cases = expand_grid(args.grid)
-    bar = None
-    if not args.no_progress:
-        from tqdm import tqdm
-        bar = tqdm(total=len(cases), desc='sweep', unit='case', file=sys.stderr)
-
-    def progress(done: int, total: int) -> None:
-        if bar is not None:
-            bar.update(done - bar.n)
-
     mode = 'serial' if args.serial else 'dask'
-    rows = run_sweep(cfg, keys, cases, settings, Path(args.out), mode=mode,
-                     workers=args.workers, scheduler=args.scheduler, progress=progress)
-    if bar is not None:
-        bar.close()
+    with ProgressBar(len(cases), 'sweep', 'case', disable=args.no_progress) as bar:
+        rows = run_sweep(cfg, keys, cases, settings, Path(args.out), mode=mode,
+                         workers=args.workers, scheduler=args.scheduler,
+                         progress=lambda done, total: bar.update_to(done))
     print(f'{len(rows)} cases in {args.out}')
     if args.plots:
         from drill_twin.studies.sweep_plots import plot_sweep

@@ -2,7 +2,7 @@
 
 Plain NumPy/SciPy, no ROS. Time runs along axis 0; extra axes are channels. The causal
 :class:`StreamingLowpass` is for live data (it delays the signal), the zero-phase
-:func:`zero_phase_lowpass` for whole records offline (docs/design.md, numerics). Bad
+:func:`zero_phase_lowpass` for whole records offline (docs/design.md, Analysis). Bad
 input raises :class:`~drill_twin.errors.AnalysisError` naming the value and what is allowed.
 """
 from __future__ import annotations
@@ -80,14 +80,10 @@ class StreamingLowpass:
 
     Notes
     -----
-    The filter is causal, hence delayed: 15.9 ms group delay at low frequency for the
-    defaults at 1 kHz. Compare it only with other causally filtered signals, or use
-    :func:`zero_phase_lowpass` offline.
-
-    :meth:`step` runs the same direct-form II transposed recursion as ``sosfilt``, in
-    the same operation order, on Python floats: about 20x cheaper per call than
-    ``sosfilt`` for a single sample. The state moves between the two representations
-    only when the calling pattern changes.
+    The filter is causal, hence delayed (docs/design.md, Analysis): compare it only with
+    other causally filtered signals, or use :func:`zero_phase_lowpass` offline.
+    :meth:`step` runs the recursion of ``sosfilt`` in the same operation order on Python
+    floats, which is cheaper for a single sample (bench/README.md).
     """
 
     def __init__(self, fs: float, cutoff: float = 20.0, order: int = 3, *,

@@ -1,6 +1,6 @@
 """Whirl-orbit metrics of the rotor centre (x, y) in the stationary stator frame.
 
-Conventions (docs/design.md, frames): x, y in m, origin at the stator (borehole)
+Conventions (docs/design.md, Interface contract): x, y in m, origin at the stator (borehole)
 centre, z up. *Forward* whirl is counter-clockwise seen from +z -- a positive angular
 rate of the rotor centre about +z, the same sense as positive drive rotation --
 *backward* whirl is clockwise. The paper's descriptors map onto the metrics as follows:

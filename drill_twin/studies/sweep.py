@@ -1,15 +1,11 @@
 """Parametric studies: run the model over a grid of parameter keys and tabulate the response.
 
-A *case* is a set of overrides of the configuration keys (``drive.speed`` included; the
-grid key ``speed_rpm`` is a convenience that sets it in rpm). Each case is simulated for
-``duration`` s from rest (the servo ramps up as in the lab), the first ``transient`` s are discarded, and one row of
-metrics is produced (:data:`COLUMNS`). Cases are identified by a hash of everything that
-determines their result (full parameter set, duration, transient, sample rate, code
-version), so a re-run reuses the rows already in the output table.
-
-Execution: serially, or through Dask distributed (a local cluster of one process per core
-by default, or an existing scheduler by address). The model is deterministic, so the three
-give identical rows.
+A case (a set of configuration overrides; grid key ``speed_rpm`` sets ``drive.speed`` in
+rpm) is simulated from rest for ``duration`` s, the first ``transient`` s are dropped, and
+one row of :data:`COLUMNS` is computed with the shared metrics
+(:mod:`drill_twin.signals.metrics`). Rows are keyed by a hash of every input, so a re-run
+reuses them. Cases run serially or on Dask (local cluster or a scheduler address); the
+model is deterministic, so both give identical rows.
 """
 from __future__ import annotations
 
@@ -170,8 +166,7 @@ def _run_one(base: dict[str, Any], case: dict[str, Any],
 
 def _run_batch(base: dict[str, Any], cases: list[dict[str, Any]],
                settings: SweepSettings) -> list[dict[str, Any]]:
-    """Several cases in one task: a 60 s case takes ~70 ms, less than Dask's per-task
-    overhead, so tasks carry batches."""
+    """Several cases in one task: a case costs less than Dask's per-task overhead."""
     return [_run_one(base, c, settings) for c in cases]
 
 
