@@ -32,6 +32,7 @@ from drill_twin.recording.dataset import DatasetWarning, load_recording
 from drill_twin.errors import RecordingError
 from drill_twin.contract.qos import qos_profile_yaml
 from drill_twin.recording import cdr
+from drill_twin.recording import cdr
 from drill_twin.recording.format import RecordingWarning
 from drill_twin.recording.reader import iter_messages, iter_raw
 from drill_twin.recording.summary import summary
@@ -423,7 +424,8 @@ def test_damaged_footer_is_read_linearly_with_a_warning(tmp_path, run5, field, v
 
 def test_damaged_summary_with_no_crc_is_an_error_or_a_full_read(tmp_path, run5):
     """Writers may leave the summary CRC at 0; then a damaged chunk index must still end in
-    a RecordingError or a correct read, not a crash."""
+    a RecordingError, a correct read or a read that warns it is partial -- not a crash, and
+    not messages lost without a word."""
     data = bytearray(run5.read_bytes())
     data[len(data) - 8 - 4:len(data) - 8] = b'\0\0\0\0'
     start = _summary_start(data)
@@ -435,14 +437,18 @@ def test_damaged_summary_with_no_crc_is_an_error_or_a_full_read(tmp_path, run5):
             bad[pos + off:pos + off + 8] = struct.pack('<Q', value)
             path = tmp_path / 'bad.mcap'
             path.write_bytes(bytes(bad))
-            with warnings.catch_warnings():
-                warnings.simplefilter('ignore')
+            with warnings.catch_warnings(record=True) as caught:
+                warnings.simplefilter('always')
                 try:
                     n = sum(1 for _ in bounded(lambda: list(iter_raw(path))))
-                    outcomes.add('read' if n == 25501 else 'short')
                     bounded(lambda: summary(path))
                 except RecordingError:
                     outcomes.add('error')
+                    continue
+            # a read that lost messages is a partial result: it must say so
+            warned = any(issubclass(w.category, RecordingWarning) for w in caught)
+            assert n == 25501 or warned, f'{n} of 25501 messages, no warning ({pos}+{off})'
+            outcomes.add('read' if n == 25501 else 'short, warned')
     assert 'error' in outcomes, outcomes
 
 

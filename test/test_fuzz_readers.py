@@ -373,8 +373,19 @@ def test_every_reader_survives_damage_long(original, data):
             check_analyze(original, path, str(Path(d) / 'report'))
 
 
-def test_outcomes_include_partial_reads():
-    """The fuzz above is only worth something if it reached the partial-read paths."""
-    if not any(k.endswith('partial') for k in OUTCOMES):
-        pytest.skip('run with the fuzz tests to count their outcomes')
-    assert sum(v for k, v in OUTCOMES.items() if k.endswith('partial')) >= 5, OUTCOMES
+#: readers the fuzz must drive into a partial read (the Replayer's short window and the
+#: summary's counts are complete or an error far more often; not required of them)
+PARTIAL_READERS = ('iter_raw', 'iter_messages', 'load_recording', 'truncated iter_raw')
+
+
+def test_outcomes_include_partial_reads(original):
+    """The fuzz above is only worth something if it reached the partial-read paths: every
+    reader of PARTIAL_READERS that it ran returned a warned partial result at least once."""
+    if not OUTCOMES:    # selected on its own: run the fast fuzz tests first
+        for fuzz in (test_cheap_readers_survive_damage, test_decoding_readers_survive_damage,
+                     test_truncation_gives_a_warned_prefix):
+            fuzz(original=original)
+    for reader in PARTIAL_READERS:
+        if any(k.startswith(f'{reader} ') for k in OUTCOMES):
+            assert OUTCOMES[f'{reader} partial'] > 0, (reader, dict(OUTCOMES))
+    assert sum(v for k, v in OUTCOMES.items() if k.endswith('partial')) >= 5, dict(OUTCOMES)
