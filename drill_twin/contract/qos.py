@@ -14,15 +14,18 @@ from typing import Any, Iterable, Mapping
 import yaml
 
 from drill_twin.contract.stamps import duration_dict, join_ns
+from drill_twin.contract.units import NS_PER_S
 from drill_twin.errors import RecordingError
 
 #: rmw's RMW_DURATION_INFINITE, in ns ({sec: 9223372036, nsec: 854775807}).
-INFINITE_NS = 9223372036 * 1_000_000_000 + 854775807
+INFINITE_NS = 9223372036 * NS_PER_S + 854775807
 CHOICES = {
     'history': ('keep_last', 'keep_all', 'system_default', 'unknown'),
-    'reliability': ('reliable', 'best_effort', 'system_default', 'unknown'),
-    'durability': ('volatile', 'transient_local', 'system_default', 'unknown'),
-    'liveliness': ('automatic', 'manual_by_topic', 'system_default', 'unknown'),
+    'reliability': ('reliable', 'best_effort', 'system_default', 'unknown', 'best_available'),
+    'durability': ('volatile', 'transient_local', 'system_default', 'unknown',
+                   'best_available'),
+    'liveliness': ('automatic', 'manual_by_topic', 'system_default', 'unknown',
+                   'best_available'),
 }
 # rmw enum values as some writers store them (rosbag2 before Jazzy wrote integers)
 _ENUM_CODES = {

@@ -6,9 +6,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from drill_twin.contract.units import RPM
 from drill_twin.errors import ConfigError
-
-RPM = math.pi / 30.0
 
 
 @dataclass(frozen=True)
