@@ -13,7 +13,7 @@ from sensor_msgs.msg import JointState  # noqa: E402
 from std_msgs.msg import Float64  # noqa: E402
 from std_srvs.srv import SetBool, Trigger  # noqa: E402
 
-from drill_twin.nodes._common import stamp_ns  # noqa: E402
+from drill_twin.contract.stamps import stamp_to_ns  # noqa: E402
 from drill_twin.nodes.servo_drive import ServoDriveNode  # noqa: E402
 
 AMAX = 10.0
@@ -38,7 +38,7 @@ class DriveProbe:
 
     def _on_state(self, msg: JointState) -> None:
         assert list(msg.name) == ['top_drive']
-        self.states.append((stamp_ns(msg.header.stamp), msg.position[0], msg.velocity[0],
+        self.states.append((stamp_to_ns(msg.header.stamp), msg.position[0], msg.velocity[0],
                             msg.effort[0]))
 
     def enable(self, on: bool = True):

@@ -12,7 +12,7 @@ from sensor_msgs.msg import Imu, JointState  # noqa: E402
 from std_msgs.msg import Float64  # noqa: E402
 
 from drill_twin.contract import UNMEASURED_AXIS_VARIANCE  # noqa: E402
-from drill_twin.nodes._common import stamp_ns  # noqa: E402
+from drill_twin.contract.stamps import stamp_to_ns  # noqa: E402
 from drill_twin.nodes.rig import RigNode  # noqa: E402
 from drill_twin.nodes.sensors import AccelerometerNode, StrainGaugeNode  # noqa: E402
 from drill_twin.nodes.servo_drive import ServoDriveNode  # noqa: E402
@@ -53,7 +53,7 @@ def test_accelerometer_publishes_every_daq_sample_with_frame_and_covariance(lab)
     t_start = clock.now().nanoseconds
     lab.spin_for(2.0)
     elapsed = (clock.now().nanoseconds - t_start) / 1e9
-    stamps = np.array([stamp_ns(m.header.stamp) for m in imus])
+    stamps = np.array([stamp_to_ns(m.header.stamp) for m in imus])
     # no sample lost or duplicated: stamps on the 1 ms grid, consecutive
     assert np.all(np.diff(stamps) == 1_000_000)
     # the published rate, by the stamps: exactly the DAQ rate (consecutive on the grid)
@@ -80,7 +80,7 @@ def test_accelerometer_publishes_every_daq_sample_with_frame_and_covariance(lab)
     tz = np.array([t.wrench.torque.z for t in torques])
     assert np.all(np.isfinite(tz))
     # the drive reports the rig's shaft torque as its effort (same number as /rig/truth)
-    shaft = {stamp_ns(m.header.stamp): m.effort[2] for m in truth}
+    shaft = {stamp_to_ns(m.header.stamp): m.effort[2] for m in truth}
     efforts = [m.effort[0] for m in drive_states[-50:]]
     assert all(e != 0.0 for e in efforts)
     assert min(shaft.values()) <= min(efforts) and max(efforts) <= max(shaft.values())
@@ -110,7 +110,7 @@ def test_twin_follows_a_drive_speed_change(lab):
     twist = np.array([m.position[2] for m in states[n_before:]])
     assert twist.min() < -0.01
     # output at publish_rate: 100 Hz stamps, 10 ms apart
-    stamps = np.array([stamp_ns(m.header.stamp) for m in states])
+    stamps = np.array([stamp_to_ns(m.header.stamp) for m in states])
     assert np.all(np.diff(stamps) == 10_000_000)
     assert list(states[-1].name) == ['rotor_x', 'rotor_y', 'rotor_twist']
     assert lab.spin_until(lambda: len(perf) >= 2, 3.0)
@@ -149,17 +149,17 @@ def test_twin_prediction_matches_the_rig_with_the_same_parameters(lab):
     command(lab, probe, 10.472)
     assert lab.spin_until(lambda: len(truth) > 2500 and len(pred) > 2500, 8.0)
     lab.spin_for(0.1)
-    by_stamp = {stamp_ns(m.header.stamp): m for m in truth}
-    pairs = [(by_stamp[stamp_ns(m.header.stamp)], m) for m in pred
-             if stamp_ns(m.header.stamp) in by_stamp]
+    by_stamp = {stamp_to_ns(m.header.stamp): m for m in truth}
+    pairs = [(by_stamp[stamp_to_ns(m.header.stamp)], m) for m in pred
+             if stamp_to_ns(m.header.stamp) in by_stamp]
     assert len(pairs) > 2000
     a = np.array([list(r.position) + list(r.velocity) + list(r.effort) for r, _ in pairs])
     b = np.array([list(p.position) + list(p.velocity) + list(p.effort) for _, p in pairs])
     assert np.abs(a[:, 0:2]).max() > 1e-4            # the rotor does move (mm orbit)
     assert np.abs(a - b).max() <= 1e-12
     # control: a twin with other parameters (dry annulus) visibly disagrees
-    dry_pairs = [(by_stamp[stamp_ns(m.header.stamp)], m) for m in pred_dry
-                 if stamp_ns(m.header.stamp) in by_stamp]
+    dry_pairs = [(by_stamp[stamp_to_ns(m.header.stamp)], m) for m in pred_dry
+                 if stamp_to_ns(m.header.stamp) in by_stamp]
     assert len(dry_pairs) > 2000
     dx = max(abs(r.position[0] - d.position[0]) for r, d in dry_pairs)
     assert dx > 1e-4

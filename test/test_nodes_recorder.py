@@ -35,8 +35,8 @@ from std_msgs.msg import Float64  # noqa: E402
 from drill_twin.errors import ConfigError, RecordingError  # noqa: E402
 from drill_twin.recording.reader import iter_messages  # noqa: E402
 from drill_twin.recording.summary import summary  # noqa: E402
-from drill_twin.nodes.recorder import (  # noqa: E402
-    installed_definition, offered_qos_yaml, RecorderNode, subscription_qos)
+from drill_twin.nodes.qos import offered_qos_yaml, subscription_qos  # noqa: E402
+from drill_twin.nodes.recorder import installed_definition, RecorderNode  # noqa: E402
 
 BEST_EFFORT = QoSProfile(depth=50, reliability=ReliabilityPolicy.BEST_EFFORT)
 RELIABLE = QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE)

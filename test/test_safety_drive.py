@@ -29,7 +29,7 @@ from sensor_msgs.msg import JointState  # noqa: E402
 from std_msgs.msg import Empty, Float64, String  # noqa: E402
 from std_srvs.srv import SetBool, Trigger  # noqa: E402
 
-from drill_twin.nodes._common import stamp_ns  # noqa: E402
+from drill_twin.contract.stamps import stamp_to_ns  # noqa: E402
 from drill_twin.nodes.servo_drive import ServoDriveNode, WATCHDOG_DEFAULT  # noqa: E402
 
 VMAX, AMAX = 31.416, 10.0
@@ -55,7 +55,7 @@ class Probe:
         self.params_cli = self.node.create_client(SetParameters, '/servo_drive/set_parameters')
 
     def _on_state(self, msg: JointState) -> None:
-        self.states.append((stamp_ns(msg.header.stamp), msg.position[0], msg.velocity[0]))
+        self.states.append((stamp_to_ns(msg.header.stamp), msg.position[0], msg.velocity[0]))
 
     def enable(self, on: bool = True, timeout: float = 5.0):
         return self.lab.call(self.enable_cli, SetBool.Request(data=on), timeout)

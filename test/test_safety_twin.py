@@ -23,7 +23,7 @@ from rclpy.parameter import Parameter  # noqa: E402
 from sensor_msgs.msg import JointState  # noqa: E402
 from std_msgs.msg import Float64, Float64MultiArray  # noqa: E402
 
-from drill_twin.nodes._common import set_stamp, stamp_ns  # noqa: E402
+from drill_twin.contract.stamps import set_stamp, stamp_to_ns  # noqa: E402
 from drill_twin.nodes.model_node import CATCHUP_BLOCKS  # noqa: E402
 from drill_twin.nodes.rig import RigNode  # noqa: E402
 from drill_twin.nodes.servo_drive import ServoDriveNode  # noqa: E402
@@ -40,7 +40,7 @@ def collect(node, msg_type, topic, depth=5000):
 
 
 def stamps(msgs) -> np.ndarray:
-    return np.array([stamp_ns(m.header.stamp) for m in msgs], dtype=np.int64)
+    return np.array([stamp_to_ns(m.header.stamp) for m in msgs], dtype=np.int64)
 
 
 def values(diag: DiagnosticArray) -> dict[str, float]:
@@ -94,13 +94,13 @@ def test_a_runaway_state_is_discarded_and_restarted_at_rest_at_the_drive_speed(l
     twin.model.state[0] = 20 * clearance                  # the test hook: 0.3 m off-centre
     assert lab.spin_until(lambda: twin.stats.diverged >= 1, 2.0)
     assert 'runaway' in twin.stats.last_divergence
-    assert lab.spin_until(lambda: len(states) > 0 and stamp_ns(states[-1].header.stamp)
+    assert lab.spin_until(lambda: len(states) > 0 and stamp_to_ns(states[-1].header.stamp)
                           > twin.sample_time(k_inject) + 500 * MS, 3.0)
     assert radius(states).max() < clearance               # the runaway block never went out
     t = stamps(states)
     assert np.all(np.diff(t) == MS)
     first = states[int(np.searchsorted(t, twin.sample_time(k_inject + 1)))]
-    assert stamp_ns(first.header.stamp) == twin.sample_time(k_inject + 1)
+    assert stamp_to_ns(first.header.stamp) == twin.sample_time(k_inject + 1)
     assert math.hypot(first.position[0], first.position[1]) < 1e-5   # centred ...
     assert abs(first.position[2]) < 1e-4                  # ... untwisted: at rest
     assert abs(twin.drive_speed - 5.0) < 1e-3             # turning with the drive

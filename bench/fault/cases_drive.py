@@ -225,5 +225,5 @@ def case_e(bench: FaultBench) -> None:
 
 def command_depth() -> int:
     """Depth of the drive's /drive/command subscription queue."""
-    from drill_twin.nodes._common import COMMAND_QOS
+    from drill_twin.nodes.qos import COMMAND_QOS
     return COMMAND_QOS.depth

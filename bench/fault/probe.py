@@ -89,7 +89,7 @@ class Probe:
         from std_srvs.srv import SetBool
 
         from drill_twin.recording.cdr import header_stamp_ns
-        from drill_twin.nodes._common import COMMAND_QOS
+        from drill_twin.nodes.qos import COMMAND_QOS
         from drill_twin.nodes.runtime import make_executor
 
         self._rclpy = rclpy

@@ -25,7 +25,8 @@ from drill_twin.contract import DRIVE_JOINT, ROTOR_JOINTS
 from drill_twin.errors import ConfigError, DrillTwinError
 from drill_twin.analysis.live import (AnalysisResult, AnalysisSettings, ERROR, LiveAnalyzer,
                                   OK, PSD_ROWS, settings_specs, WARN)
-from drill_twin.nodes._common import reliable, set_stamp, stamp_ns, STATE_QOS
+from drill_twin.contract.stamps import set_stamp, stamp_to_ns
+from drill_twin.nodes.qos import reliable, STATE_QOS
 from drill_twin.nodes.runtime import run_nodes
 from drill_twin.nodes.parameters import NodeParameters
 
@@ -174,7 +175,7 @@ class AnalysisNode(Node):
             frame = msg.header.frame_id
             if self._frames.get(name) != frame:
                 self._frames[name] = frame
-            out = add(name, stamp_ns(msg.header.stamp), acc.x, acc.y)
+            out = add(name, stamp_to_ns(msg.header.stamp), acc.x, acc.y)
             if out:
                 vec.header.frame_id = frame
                 for t_ns, y in out:
@@ -194,7 +195,7 @@ class AnalysisNode(Node):
                 x, y = msg.position[ix], msg.position[iy]
             except (ValueError, IndexError):
                 x = y = math.nan  # malformed: counted as a non-finite sample
-            add(name, stamp_ns(msg.header.stamp), x, y)
+            add(name, stamp_to_ns(msg.header.stamp), x, y)
         return callback
 
     def _on_drive(self, msg: JointState) -> None:
@@ -202,7 +203,7 @@ class AnalysisNode(Node):
             speed = msg.velocity[msg.name.index(DRIVE_JOINT)]
         except (ValueError, IndexError):
             speed = math.nan
-        self.core.add_drive_speed(stamp_ns(msg.header.stamp), speed)
+        self.core.add_drive_speed(stamp_to_ns(msg.header.stamp), speed)
 
     # -- periodic analysis ------------------------------------------------------------------
     def tick(self) -> AnalysisResult:

@@ -80,7 +80,9 @@ from drill_twin.config import param_metadata, parameter_specs
 from drill_twin.contract import DRIVE_JOINT
 from drill_twin.model.drive import DriveTrack
 from drill_twin.model.rotor import Model, ModelDivergedError, Outputs
-from drill_twin.nodes._common import NS_PER_S, STATE_QOS, reliable, stamp_ns
+from drill_twin.contract.stamps import stamp_to_ns
+from drill_twin.contract.units import NS_PER_S
+from drill_twin.nodes.qos import STATE_QOS, reliable
 from drill_twin.nodes.parameters import NodeParameters
 
 MODEL_EXTRAS = {
@@ -199,7 +201,7 @@ class ModelNode(Node):
                        f'and {len(msg.velocity)} velocities')
             return
         now = self.get_clock().now().nanoseconds
-        t = stamp_ns(msg.header.stamp) or now
+        t = stamp_to_ns(msg.header.stamp) or now
         previous = self.track.latest_ns
         phi, omega = float(msg.position[i]), float(msg.velocity[i])
         reason = self.track.offer(t, phi, omega, now_ns=now,

@@ -18,7 +18,7 @@ from std_msgs.msg import Float64
 from std_srvs.srv import SetBool
 
 from drill_twin.model.profile import SpeedProfile
-from drill_twin.nodes._common import COMMAND_QOS
+from drill_twin.nodes.qos import COMMAND_QOS
 
 
 class OperatorNode(Node):
@@ -89,7 +89,7 @@ class PerformanceMonitor(Node):
     def __init__(self, prefixes=('rig', 'twin'), **kwargs: Any):
         super().__init__(kwargs.pop('node_name', 'performance_monitor'), **kwargs)
         from diagnostic_msgs.msg import DiagnosticArray
-        from drill_twin.nodes._common import reliable
+        from drill_twin.nodes.qos import reliable
         self.windows: dict[str, list[dict]] = {p: [] for p in prefixes}
         for prefix in prefixes:
             self.create_subscription(DiagnosticArray, f'{prefix}/performance',

@@ -82,76 +82,20 @@ from typing import Any, Optional
 import rclpy
 from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
-from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.qos import DurabilityPolicy, ReliabilityPolicy
 from rclpy.topic_or_service_is_hidden import topic_or_service_is_hidden
-import yaml
 
 from drill_twin.config import param_metadata
 from drill_twin.contract import msgdefs
 from drill_twin.errors import ConfigError, RecordingError
 from drill_twin.recording.writer import McapRecorder
 from drill_twin.nodes.parameters import NodeParameters
+from drill_twin.nodes.qos import offered_qos_yaml, subscription_qos
 from drill_twin.nodes.runtime import run_nodes
 
-__all__ = ['RecorderNode', 'installed_definition', 'main', 'offered_qos_yaml',
-           'subscription_qos']
+__all__ = ['RecorderNode', 'installed_definition', 'main']
 
 _U32_MASK = 0xFFFFFFFF
-
-
-# ------------------------------------------------------------------------ QoS helpers
-
-def _duration(d: Any) -> dict:
-    sec, nsec = divmod(int(d.nanoseconds), 1_000_000_000)
-    return {'sec': sec, 'nsec': nsec}
-
-
-def _policy(value: Any) -> str:
-    try:
-        return value.short_key
-    except AttributeError:
-        return 'unknown'
-
-
-def offered_qos_yaml(profiles: list) -> str:
-    """Offered QoS profiles as the rosbag2 (Jazzy, bag metadata v9) YAML string.
-
-    Parameters
-    ----------
-    profiles : list of rclpy.qos.QoSProfile
-        One per publisher (``TopicEndpointInfo.qos_profile``).
-
-    Returns
-    -------
-    str
-        A YAML sequence, keys in rosbag2's order, policies as lower-case strings,
-        durations as ``{sec, nsec}`` (infinite = RMW_DURATION_INFINITE).
-    """
-    entries = [{
-        'history': _policy(q.history), 'depth': int(q.depth),
-        'reliability': _policy(q.reliability), 'durability': _policy(q.durability),
-        'deadline': _duration(q.deadline), 'lifespan': _duration(q.lifespan),
-        'liveliness': _policy(q.liveliness),
-        'liveliness_lease_duration': _duration(q.liveliness_lease_duration),
-        'avoid_ros_namespace_conventions': bool(q.avoid_ros_namespace_conventions),
-    } for q in profiles]
-    return yaml.safe_dump(entries, sort_keys=False, default_flow_style=False).rstrip('\n')
-
-
-def subscription_qos(profiles: list, depth: int) -> QoSProfile:
-    """Subscription QoS matching the offers (rosbag2's adaptive rule, fixed depth).
-
-    Reliable only if every publisher is reliable, transient-local only if every
-    publisher is; KEEP_LAST ``depth`` messages.
-    """
-    reliable = bool(profiles) and all(
-        q.reliability == ReliabilityPolicy.RELIABLE for q in profiles)
-    latched = bool(profiles) and all(
-        q.durability == DurabilityPolicy.TRANSIENT_LOCAL for q in profiles)
-    return QoSProfile(
-        history=HistoryPolicy.KEEP_LAST, depth=depth,
-        reliability=ReliabilityPolicy.RELIABLE if reliable else ReliabilityPolicy.BEST_EFFORT,
-        durability=DurabilityPolicy.TRANSIENT_LOCAL if latched else DurabilityPolicy.VOLATILE)
 
 
 # ------------------------------------------------------------------ type definitions

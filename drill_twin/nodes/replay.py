@@ -39,42 +39,17 @@ import threading
 from typing import Optional
 
 import rclpy
-import yaml
 from rclpy.node import Node
 from rclpy.signals import SignalHandlerOptions
-from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rosgraph_msgs.msg import Clock
 from std_srvs.srv import SetBool
 
 from drill_twin.config import param_metadata
 from drill_twin.errors import DrillTwinError
 from drill_twin.recording.replay import ReplayOptions, Replayer, parse_remap
-from drill_twin.nodes._common import reliable, set_stamp
+from drill_twin.contract.stamps import set_stamp
+from drill_twin.nodes.qos import qos_from_offer, reliable
 from drill_twin.nodes.parameters import NodeParameters
-
-
-def qos_from_offer(text: str, default_depth: int = 1000) -> QoSProfile:
-    """A subscriber-compatible publisher QoS from rosbag2's ``offered_qos_profiles`` YAML."""
-    profile = reliable(default_depth)
-    try:
-        offers = yaml.safe_load(text) if text else None
-    except yaml.YAMLError:
-        offers = None
-    if not offers or not isinstance(offers, list) or not isinstance(offers[0], dict):
-        return profile
-    o = offers[0]
-    rel = str(o.get('reliability', 'reliable')).lower()
-    dur = str(o.get('durability', 'volatile')).lower()
-    hist = str(o.get('history', 'keep_last')).lower()
-    depth = o.get('depth', default_depth)
-    return QoSProfile(
-        reliability=(ReliabilityPolicy.BEST_EFFORT if rel in ('best_effort', '2')
-                     else ReliabilityPolicy.RELIABLE),
-        durability=(DurabilityPolicy.TRANSIENT_LOCAL if dur in ('transient_local', '1')
-                    else DurabilityPolicy.VOLATILE),
-        history=HistoryPolicy.KEEP_ALL if hist in ('keep_all', '2') else HistoryPolicy.KEEP_LAST,
-        # at least the offered depth, and deep enough for a 2x burst at 1 kHz
-        depth=max(int(depth) if isinstance(depth, int) and depth > 0 else 1, default_depth))
 
 
 def _message_class(type_name: str):

@@ -9,21 +9,16 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
-from geometry_msgs.msg import WrenchStamped
 from rclpy.node import Node
-from sensor_msgs.msg import Imu
 from std_msgs.msg import Float64MultiArray
 
-from drill_twin.contract import UNUSED_COVARIANCE, accel_covariance
+from drill_twin.contract import accel_covariance
 from drill_twin.model.rotor import Outputs
 from drill_twin.model.sensors import Accelerometer, StrainGauge
-from drill_twin.nodes._common import STATE_QOS, split_stamps, stream_qos
+from drill_twin.nodes.messages import TopicWriter, parse_samples
 from drill_twin.nodes.parameters import NodeParameters
-from drill_twin.nodes.rig import parse_samples
+from drill_twin.nodes.qos import STATE_QOS, stream_qos
 from drill_twin.nodes.runtime import run_nodes
-
-#: frame of /rig/torque (the strain gauge sits on the shaft; same as the offline simulator)
-SHAFT_FRAME = 'shaft'
 
 
 class _DaqNode(Node):
@@ -88,7 +83,7 @@ class AccelerometerNode(_DaqNode):
         'chuck'); orientation and angular velocity not measured (covariance[0] = -1);
         linear_acceleration_covariance diag = sensor variance (noise^2 + resolution^2/12)
         for x and y; z is not measured: z = 0 with variance 1e9 (m/s^2)^2
-        (``core.contract.accel_covariance``), so a filter fusing it ignores it.
+        (``contract.accel_covariance``), so a filter fusing it ignores it.
 
     Parameters
     ----------
@@ -98,29 +93,16 @@ class AccelerometerNode(_DaqNode):
 
     def __init__(self, **kwargs: Any):
         super().__init__('accelerometer', **kwargs)
-        self._pub = self.create_publisher(Imu, 'rig/accel', stream_qos(self.cfg.sensors.rate))
-        self._msg = Imu()
-        self._msg.orientation.w = 1.0
-        self._msg.orientation_covariance = list(UNUSED_COVARIANCE)
-        self._msg.angular_velocity_covariance = list(UNUSED_COVARIANCE)
+        self._writer = TopicWriter(self, '/rig/accel', stream_qos(self.cfg.sensors.rate),
+                                   ('ax', 'ay'))
 
     def make_sensor(self) -> Accelerometer:
         return Accelerometer(self.cfg.sensors)
 
     def publish_block(self, out: Outputs) -> int:
-        readings = self.sensor.sample(out).tolist()
-        secs, nsecs = split_stamps(out.t_ns)
-        msg = self._msg
-        msg.header.frame_id = self.cfg.sensors.accel_frame
-        msg.linear_acceleration_covariance = list(accel_covariance(self.sensor.variance))
-        stamp, acc = msg.header.stamp, msg.linear_acceleration
-        for sec, nsec, (ax, ay) in zip(secs, nsecs, readings):
-            stamp.sec = sec
-            stamp.nanosec = nsec
-            acc.x = ax
-            acc.y = ay
-            self._pub.publish(msg)
-        return len(readings)
+        self._writer.set_fields(self.cfg.sensors.accel_frame, linear_acceleration_covariance=(
+            list(accel_covariance(self.sensor.variance))))
+        return self._writer.publish(out.t_ns, self.sensor.sample(out))
 
 
 class StrainGaugeNode(_DaqNode):
@@ -142,25 +124,14 @@ class StrainGaugeNode(_DaqNode):
 
     def __init__(self, **kwargs: Any):
         super().__init__('strain_gauge', **kwargs)
-        self._pub = self.create_publisher(WrenchStamped, 'rig/torque',
-                                          stream_qos(self.cfg.sensors.rate))
-        self._msg = WrenchStamped()
-        self._msg.header.frame_id = SHAFT_FRAME
+        self._writer = TopicWriter(self, '/rig/torque', stream_qos(self.cfg.sensors.rate),
+                                   ('tz',))
 
     def make_sensor(self) -> StrainGauge:
         return StrainGauge(self.cfg.sensors)
 
     def publish_block(self, out: Outputs) -> int:
-        readings = self.sensor.sample(out).tolist()
-        secs, nsecs = split_stamps(out.t_ns)
-        msg = self._msg
-        stamp, torque = msg.header.stamp, msg.wrench.torque
-        for sec, nsec, tq in zip(secs, nsecs, readings):
-            stamp.sec = sec
-            stamp.nanosec = nsec
-            torque.z = tq
-            self._pub.publish(msg)
-        return len(readings)
+        return self._writer.publish(out.t_ns, self.sensor.sample(out)[:, None])
 
 
 def main_accelerometer(args: list[str] | None = None) -> int:

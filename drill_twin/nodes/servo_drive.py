@@ -20,7 +20,7 @@ Safety behaviour, in one place:
   ``watchdog_timeout:=0.0`` switches it off, deliberately;
 * the e-stop latches until ``drive/reset``; reset leaves the drive disabled;
 * shutdown (SIGINT, SIGTERM, an exception escaping a callback, see
-  :func:`drill_twin.nodes._common.run_nodes`) is a controlled stop: disable, ramp to zero
+  :func:`drill_twin.nodes.runtime.run_nodes`) is a controlled stop: disable, ramp to zero
   at ``drive.max_acceleration`` while publishing the state (at most ``stop_timeout`` s, a
   second signal cuts it short), halt, publish a final zero-speed state.
 """
@@ -31,18 +31,16 @@ import threading
 import time
 from typing import Any
 
-import numpy as np
 from rclpy.duration import Duration
 from rclpy.node import Node
-from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64, Float64MultiArray
 from std_srvs.srv import SetBool, Trigger
 
 from drill_twin.config import param_metadata
-from drill_twin.contract import DRIVE_JOINT
 from drill_twin.model.drive import DriveController
 from drill_twin.errors import CommandRejected
-from drill_twin.nodes._common import COMMAND_QOS, STATE_QOS, set_stamp
+from drill_twin.nodes.messages import TopicWriter, sample_columns
+from drill_twin.nodes.qos import COMMAND_QOS, STATE_QOS
 from drill_twin.nodes.runtime import run_nodes
 from drill_twin.nodes.parameters import NodeParameters
 
@@ -122,9 +120,7 @@ class ServoDriveNode(Node):
         self._effort_ns = 0
         self._last_ns: int | None = None
         self._watchdog_reported = False
-        self._state_pub = self.create_publisher(JointState, 'drive/state', STATE_QOS)
-        self._msg = JointState()
-        self._msg.name = [DRIVE_JOINT]
+        self._state = TopicWriter(self, '/drive/state', STATE_QOS, ('phi', 'omega', 'effort'))
         self.create_subscription(Float64, 'drive/command', self._on_command, COMMAND_QOS)
         self.create_subscription(Float64MultiArray, 'rig/samples', self._on_samples,
                                  STATE_QOS)
@@ -169,18 +165,13 @@ class ServoDriveNode(Node):
                                       throttle_duration_sec=1.0)
 
     def _on_samples(self, msg: Float64MultiArray) -> None:
-        dims = msg.layout.dim
-        if len(dims) != 2 or dims[0].size == 0:
+        try:
+            torque = sample_columns(msg, ('shaft_torque',))
+        except ValueError:
             return
-        labels = dims[1].label.split(',')
-        if 'shaft_torque' not in labels:
+        if not torque.size:
             return
-        cols = dims[1].size
-        data = np.asarray(msg.data, dtype=np.float64)
-        i = msg.layout.data_offset + (dims[0].size - 1) * cols + labels.index('shaft_torque')
-        if i >= data.size:
-            return
-        value = float(data[i])
+        value = float(torque[-1, 0])
         if math.isfinite(value):
             self.effort = value
             self._effort_ns = self.get_clock().now().nanoseconds
@@ -227,12 +218,7 @@ class ServoDriveNode(Node):
         self._publish(now, phi, omega, self.effort if fresh else 0.0)
 
     def _publish(self, t_ns: int, phi: float, omega: float, effort: float) -> None:
-        msg = self._msg
-        set_stamp(msg.header.stamp, t_ns)
-        msg.position = [phi]
-        msg.velocity = [omega]
-        msg.effort = [effort]
-        self._state_pub.publish(msg)
+        self._state.publish_one(t_ns, (phi, omega, effort))
 
     def _stamp_after_last(self, min_step_ns: int = 1) -> int:
         """Node-clock time, but never before the last published stamp + ``min_step_ns``."""
@@ -309,7 +295,7 @@ class ServoDriveNode(Node):
         # the context is shut down right after close(): wait (bounded) until every
         # reliable subscriber has the zero state (bench/fault_injection.py saw it lost)
         try:
-            self._state_pub.wait_for_all_acked(Duration(seconds=0.5))
+            self._state.publisher.wait_for_all_acked(Duration(seconds=0.5))
         except Exception:  # noqa: BLE001 - best effort during shutdown
             pass
         self.get_logger().info('servo drive shut down: disabled, zero speed published')

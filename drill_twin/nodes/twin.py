@@ -8,17 +8,18 @@ import math
 from typing import Any, Mapping
 
 import numpy as np
-from geometry_msgs.msg import WrenchStamped
-from sensor_msgs.msg import Imu, JointState
 
 from drill_twin.config import param_metadata
-from drill_twin.contract import STATOR_FRAME, UNUSED_COVARIANCE, accel_covariance
+from drill_twin.contract.messages import model_block, model_columns
 from drill_twin.model.rotor import Outputs
 from drill_twin.model.sensors import true_acceleration
-from drill_twin.nodes._common import split_stamps, stream_qos
 from drill_twin.nodes.model_node import ModelNode
-from drill_twin.nodes.rig import publish_rotor_states, rotor_state_message
+from drill_twin.nodes.messages import TopicWriter
+from drill_twin.nodes.qos import stream_qos
 from drill_twin.nodes.runtime import run_nodes
+
+#: twin topics written from the model outputs (``Column.source`` in the contract)
+MODEL_TOPICS = ('/twin/state', '/twin/mud_force', '/twin/contact_force')
 
 
 #: the lowest non-zero twin publish rate, Hz
@@ -67,7 +68,7 @@ class TwinNode(ModelNode):
         What the accelerometer should read, noise-free, in ``sensors.accel_frame``
         ('stator' or 'chuck'); orientation and angular velocity unused (covariance[0] =
         -1); linear_acceleration_covariance x-y 0 (a noise-free prediction), z = 0 with
-        variance 1e9 (not measured), as ``core.contract.accel_covariance``.
+        variance 1e9 (not measured), as ``contract.accel_covariance``.
     twin/mud_force : geometry_msgs/WrenchStamped
         Muszynska mud force, force.x/.y in N, frame 'stator'.
     twin/contact_force : geometry_msgs/WrenchStamped
@@ -99,20 +100,8 @@ class TwinNode(ModelNode):
             desc='twin output rate (0: the DAQ rate sensors.rate); decimates the samples'))},
             **kwargs)
         qos = stream_qos(self.rate)
-        self._state_pub = self.create_publisher(JointState, 'twin/state', qos)
-        self._accel_pub = self.create_publisher(Imu, 'twin/accel', qos)
-        self._mud_pub = self.create_publisher(WrenchStamped, 'twin/mud_force', qos)
-        self._contact_pub = self.create_publisher(WrenchStamped, 'twin/contact_force', qos)
-        self._state_msg = rotor_state_message()
-        self._imu = Imu()
-        self._imu.orientation.w = 1.0
-        self._imu.orientation_covariance = list(UNUSED_COVARIANCE)
-        self._imu.angular_velocity_covariance = list(UNUSED_COVARIANCE)
-        self._imu.linear_acceleration_covariance = list(accel_covariance(0.0))
-        self._mud = WrenchStamped()
-        self._mud.header.frame_id = STATOR_FRAME
-        self._contact = WrenchStamped()
-        self._contact.header.frame_id = STATOR_FRAME
+        self._writers = {t: TopicWriter(self, t, qos, model_columns(t)) for t in MODEL_TOPICS}
+        self._accel = TopicWriter(self, '/twin/accel', qos, ('ax', 'ay'))
         self._set_decimation()
         self.published = 0
         self.get_logger().info(
@@ -140,28 +129,13 @@ class TwinNode(ModelNode):
         if first >= len(out):
             return
         rows = slice(first, None, self._every)
-        self.published += publish_rotor_states(self._state_pub, self._state_msg, times_ns,
-                                               out, self._every, first)
-        secs, nsecs = split_stamps(times_ns[rows])
-        acc = true_acceleration(out, self.cfg.sensors.accel_frame)[rows].tolist()
-        forces = np.column_stack([out.mud_fx, out.mud_fy, out.contact_fx, out.contact_fy,
-                                  out.contact_torque])[rows].tolist()
-        imu, mud, con = self._imu, self._mud, self._contact
-        imu.header.frame_id = self.cfg.sensors.accel_frame
-        for sec, nsec, (ax, ay), (mx, my, cx, cy, ct) in zip(secs, nsecs, acc, forces):
-            for m in (imu, mud, con):
-                m.header.stamp.sec = sec
-                m.header.stamp.nanosec = nsec
-            imu.linear_acceleration.x = ax
-            imu.linear_acceleration.y = ay
-            mud.wrench.force.x = mx
-            mud.wrench.force.y = my
-            con.wrench.force.x = cx
-            con.wrench.force.y = cy
-            con.wrench.torque.z = ct
-            self._accel_pub.publish(imu)
-            self._mud_pub.publish(mud)
-            self._contact_pub.publish(con)
+        t_ns = times_ns[rows]
+        for topic, writer in self._writers.items():
+            writer.publish(t_ns, model_block(topic, out)[rows])
+        self.published += len(t_ns)
+        frame = self.cfg.sensors.accel_frame
+        self._accel.set_fields(frame)
+        self._accel.publish(t_ns, true_acceleration(out, frame)[rows])
 
 
 def main(args: list[str] | None = None) -> int:
