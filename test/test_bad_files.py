@@ -32,7 +32,6 @@ from drill_twin.recording.dataset import DatasetWarning, load_recording
 from drill_twin.errors import RecordingError
 from drill_twin.contract.qos import qos_profile_yaml
 from drill_twin.recording import cdr
-from drill_twin.recording import cdr
 from drill_twin.recording.format import RecordingWarning
 from drill_twin.recording.reader import iter_messages, iter_raw
 from drill_twin.recording.summary import summary
@@ -531,12 +530,12 @@ def test_channel_without_schema(tmp_path, capsys):
 
 # --------------------------------------------------------------------------- import
 
-MAP = '''time: {column: t, unit: s}
+MAP = """time: {column: t, unit: s}
 topics:
   /rig/accel:
     x: {column: ax, unit: g}
     y: {column: ay, unit: g}
-'''
+"""
 GOOD = 't,ax,ay\n' + ''.join(f'{i * 0.001:g},{np.sin(i / 10):.6f},{np.cos(i / 10):.6f}\n'
                              for i in range(100))
 

@@ -63,7 +63,7 @@ MAP = 'time: {column: t, unit: s}\ntopics:\n  /rig/accel:\n    x: {column: ax, u
     ('t,ax\n0,1\n0.1,x\n', 'g', 'line 3: not a number'),
     ('t,ax\n0,1\n0.1\n', 'g', 'line 3: 1 values for 2 columns'),
     ('t,ax\n', 'g', 'no data rows'),
-    ('t,ax\n0,1\n0.1,nan\n', 'g', "non-finite value at row 1"),
+    ('t,ax\n0,1\n0.1,nan\n', 'g', 'non-finite value at row 1'),
 ])
 def test_bad_files_and_mappings_give_clear_errors(tmp_path, capsys, csv_text, unit, fragment):
     src = _write(tmp_path, 'd.csv', csv_text)

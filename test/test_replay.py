@@ -1,7 +1,6 @@
 """Replay: schedule, filters, loop, /clock, truncated files, bag directories."""
 import shutil
 import time
-import warnings
 
 import numpy as np
 import pytest
@@ -11,8 +10,6 @@ from drill_twin.errors import ConfigError
 from drill_twin.recording.format import RecordingWarning
 from drill_twin.recording.summary import summary
 from drill_twin.recording.replay import Replayer, ReplayOptions, parse_remap
-
-from conftest import spin_until
 
 
 @pytest.fixture(scope='module')
