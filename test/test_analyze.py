@@ -30,7 +30,7 @@ from drill_twin.recording.reader import iter_messages
 from drill_twin.recording.writer import McapRecorder
 from drill_twin.signals.orbit import orbit_metrics
 from drill_twin.analysis.offline import analyze, process
-from drill_twin.analysis.report import write_report
+from drill_twin.analysis.report import comparison_table, SCHEMA_VERSION, write_report
 from drill_twin.analysis.run import AnalysisSettings
 
 PNG_MAGIC = b'\x89PNG\r\n\x1a\n'
@@ -357,3 +357,16 @@ def test_speed_ramp_gets_a_spectrogram(tmp_path, capsys):
     assert doc['figures']['spectrogram'] == 'spectrogram.png'
     _check_png(tmp_path / 'ramp' / 'spectrogram.png')
     assert '](spectrogram.png)' in (tmp_path / 'ramp' / 'report.md').read_text()
+
+
+def test_comparison_reads_run_entries_of_older_summaries(analysed):
+    """Rows are looked up by key path: an entry lacking keys (an older writer) gives None."""
+    _, _, target = analysed[50]
+    new = json.loads((target / 'summary.json').read_text())
+    assert new['schema'] == f'drill_twin.analysis/{SCHEMA_VERSION}'
+    old = json.loads(json.dumps(new['runs'][0]))
+    del old['orbit']['whirl_peak_frequency_hz'], old['forces']
+    rows = {r['key']: r for r in comparison_table([old, new['runs'][0]])}
+    assert rows['orbit.whirl_peak_frequency_hz']['values'][0] is None
+    assert rows['forces.mud.rms_n']['values'][0] is None
+    assert rows['orbit.mean_radius_m']['ratio'] == pytest.approx(1.0)

@@ -74,11 +74,6 @@ class SampleBuffer:
         return self._len
 
     @property
-    def last_t(self) -> Optional[int]:
-        """Newest accepted stamp, ns (None while empty)."""
-        return int(self._t[self._len - 1]) if self._len else None
-
-    @property
     def rate_hz(self) -> Optional[float]:
         """Nominal sample rate, Hz (None until known)."""
         return NS / self.dt_ns if self.dt_ns else None

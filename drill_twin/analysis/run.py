@@ -5,15 +5,14 @@ The result dataclasses are typed; ``to_json`` gives each one's entry of ``summar
 """
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field
-import math
+from dataclasses import asdict, dataclass, field, fields
 from typing import Any, Optional
 
 import numpy as np
 
-from drill_twin.config import Config
+from drill_twin.config import check_value, Config, param_field
 from drill_twin.contract.units import RAD_S_TO_RPM
-from drill_twin.errors import AnalysisError
+from drill_twin.errors import AnalysisError, ConfigError
 from drill_twin.recording.dataset import Recording
 from drill_twin.signals.metrics import SignalStats, SpectrumMetrics, WhirlMetrics
 from drill_twin.signals.orbit import OrbitMetrics
@@ -25,82 +24,53 @@ __all__ = ['AnalysisSettings', 'DriveSummary', 'ForceSummary', 'OrbitSummary', '
 
 @dataclass(frozen=True)
 class AnalysisSettings:
-    """Everything the analysis can be told; validated on construction.
+    """Everything the offline analysis can be told: unit, range and meaning of each field
+    in its metadata (:func:`~drill_twin.config.param_field`); validated on construction.
 
-    Parameters
-    ----------
-    cutoff_hz : float
-        Low-pass cut-off, Hz (paper: 20).
-    order : int
-        Butterworth order (paper: 3).
-    skip_s : float or None
-        Start-up transient to discard, s from the window start; None chooses it
-        (:func:`choose_skip`).
-    skip_fraction : float
-        Automatic skip: at least this fraction of the window (default 0.25).
-    settle_tolerance : float
-        Automatic skip: the drive counts as settled once it stays within this fraction of
-        its final speed (default 0.02).
-    psd_segment_s : float
-        Welch segment length, s (default 10 s: 0.1 Hz bins).
-    psd_overlap : float
-        Welch overlap as a fraction of the segment, [0, 1) (default 0.5).
-    psd_window : str
-        Welch window (default 'hann').
-    integration_highpass_hz : float
-        Drift high-pass of the acceleration integration, Hz (default 0.3, below 1x at
-        50 rpm).
-    integration_order : int
-        Order of that high-pass (default 3: flatter in band than 2 and less sensitive
-        to sensor noise below the corner).
-    n_harmonics : int
-        Harmonics of 1x reported and marked (default 3).
-    clearance_m : float or None
-        Radial clearance, m; None takes it from the default configuration (15 mm).
-    contact_threshold_n : float
-        Contact-force magnitude above which a sample counts as in contact, N.
+    Raises
+    ------
+    AnalysisError
+        A value out of range; the message names the key, the value and the range.
     """
 
-    cutoff_hz: float = 20.0
-    order: int = 3
-    skip_s: Optional[float] = None
-    skip_fraction: float = 0.25
-    settle_tolerance: float = 0.02
-    psd_segment_s: float = 10.0
-    psd_overlap: float = 0.5
-    psd_window: str = 'hann'
-    integration_highpass_hz: float = 0.3
-    integration_order: int = 3
-    n_harmonics: int = 3
-    clearance_m: Optional[float] = None
-    contact_threshold_n: float = 1e-6
+    cutoff_hz: float = param_field(20.0, 'Hz', 0.0, lo_open=True,
+                                   desc='low-pass cut-off (paper: 20), below fs/2')
+    order: int = param_field(3, '-', 1, MAX_ORDER, desc='Butterworth order (paper: 3)')
+    skip_s: Optional[float] = param_field(None, 's', 0.0, desc='start-up transient discarded '
+                                          'from the window start; None: choose_skip')
+    skip_fraction: float = param_field(0.25, '-', 0.0, 1.0, hi_open=True,
+                                       desc='automatic skip: at least this much of the window')
+    settle_tolerance: float = param_field(0.02, '-', 0.0, 1.0, lo_open=True, hi_open=True,
+                                          desc='automatic skip: the drive has settled once '
+                                          'within this fraction of its final speed')
+    psd_segment_s: float = param_field(10.0, 's', 0.0, lo_open=True,
+                                       desc='Welch segment length (10 s: 0.1 Hz bins)')
+    psd_overlap: float = param_field(0.5, '-', 0.0, 1.0, hi_open=True,
+                                     desc='Welch overlap, fraction of a segment')
+    psd_window: str = param_field('hann', '-', desc='Welch window (scipy.signal.get_window)')
+    integration_highpass_hz: float = param_field(0.3, 'Hz', 0.0, lo_open=True,
+                                                 desc='drift high-pass of the acceleration '
+                                                 'integration (below 1x at 50 rpm)')
+    integration_order: int = param_field(3, '-', 1, 10, desc='order of that high-pass (3: '
+                                         'flatter in band than 2, less sensitive to noise '
+                                         'below the corner)')
+    n_harmonics: int = param_field(3, '-', 1, 10, desc='harmonics of 1x reported and marked')
+    clearance_m: Optional[float] = param_field(None, 'm', 0.0, lo_open=True,
+                                               desc='radial clearance; None: that of the '
+                                               'default configuration (15 mm)')
+    contact_threshold_n: float = param_field(1e-6, 'N', 0.0, desc='contact-force magnitude '
+                                             'above which a sample is in contact')
 
     def __post_init__(self) -> None:
-        def need(ok: bool, key: str, allowed: str) -> None:
-            if not ok:
-                raise AnalysisError(f'{key} = {getattr(self, key)!r} is out of range: '
-                                    f'allowed range {allowed}')
-
-        def pos(v: Any) -> bool:
-            return isinstance(v, (int, float)) and math.isfinite(v) and v > 0
-
-        need(pos(self.cutoff_hz), 'cutoff_hz', '(0, fs/2) Hz')
-        need(isinstance(self.order, int) and 1 <= self.order <= MAX_ORDER, 'order',
-             f'1..{MAX_ORDER}')
-        need(self.skip_s is None or (isinstance(self.skip_s, (int, float))
-                                     and math.isfinite(self.skip_s) and self.skip_s >= 0),
-             'skip_s', '[0, window length) s')
-        need(0.0 <= self.skip_fraction < 1.0, 'skip_fraction', '[0, 1)')
-        need(0.0 < self.settle_tolerance < 1.0, 'settle_tolerance', '(0, 1)')
-        need(pos(self.psd_segment_s), 'psd_segment_s', '(0, inf) s')
-        need(0.0 <= self.psd_overlap < 1.0, 'psd_overlap', '[0, 1)')
-        need(pos(self.integration_highpass_hz), 'integration_highpass_hz', '(0, fs/2) Hz')
-        need(isinstance(self.integration_order, int) and 1 <= self.integration_order <= 10,
-             'integration_order', '1..10')
-        need(isinstance(self.n_harmonics, int) and 1 <= self.n_harmonics <= 10,
-             'n_harmonics', '1..10')
-        need(self.clearance_m is None or pos(self.clearance_m), 'clearance_m', '(0, inf) m')
-        need(self.contact_threshold_n >= 0, 'contact_threshold_n', '[0, inf) N')
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if (value is None and f.default is None) or f.name == 'psd_window':
+                continue     # None chooses automatically; scipy checks the window
+            try:
+                value = check_value(f.name, value, f.metadata, f.default)
+            except ConfigError as exc:
+                raise AnalysisError(str(exc)) from None
+            object.__setattr__(self, f.name, value)
 
     @property
     def clearance(self) -> float:

@@ -56,29 +56,17 @@ def signal_stats(y: ArrayLike) -> SignalStats:
 
 @dataclass(frozen=True)
 class SpectrumMetrics:
-    """What a one-sided PSD says about the response.
+    """What a one-sided PSD says about the response (frequencies in Hz).
 
-    Attributes
-    ----------
-    dominant_frequency_hz : float
-        Strongest peak above the floor, Hz (NaN: no peak).
-    peaks : tuple of (float, float)
-        Up to ``n_peaks`` (frequency in Hz, PSD) pairs, strongest first.
-    synchronous_ratio : float
-        Share of the power within the 1x band
-        (:func:`~drill_twin.signals.spectra.synchronous_ratio`); NaN without a synchronous
-        frequency in ``(floor, f_max]``.
-    harmonic_shares : tuple of float
-        Shares at 1x .. n x (empty when not asked for or not computable).
-    resolution_hz : float
-        Bin width, Hz.
+    ``synchronous_ratio`` is :func:`~drill_twin.signals.spectra.synchronous_ratio`, NaN
+    without a synchronous frequency in ``(floor, f_max]``.
     """
 
-    dominant_frequency_hz: float
-    peaks: tuple[tuple[float, float], ...]
+    dominant_frequency_hz: float             # strongest peak above the floor; NaN: none
+    peaks: tuple[tuple[float, float], ...]   # (frequency, PSD), strongest first
     synchronous_ratio: float
-    harmonic_shares: tuple[float, ...]
-    resolution_hz: float
+    harmonic_shares: tuple[float, ...]       # at 1x .. n x; empty: not computed
+    resolution_hz: float                     # bin width
 
 
 def spectrum_metrics(f: ArrayLike, p: ArrayLike, f_sync: Optional[float], *,
