@@ -36,10 +36,9 @@ class RigNode(ModelNode):
         velocity m/s, m/s, rad/s; effort = stator contact force x, y (N) and shaft torque
         K*Theta + C*Theta_dot (N*m, what the drive reports as effort).
     rig/samples : std_msgs/Float64MultiArray, one per tick (internal DAQ bus)
-        dims [samples, columns]; ``dim[1].label`` lists the columns, comma-separated:
-        ``t_sec, t_nsec`` (sample time split into integer seconds and nanoseconds since the
-        epoch, exact in float64) then every model output of ``physics.OUT_NAMES`` in SI
-        units. The sensor nodes and the drive (for its effort) consume it.
+        Every sample time and model output of the tick (layout:
+        :mod:`drill_twin.contract.samples`). The sensor nodes and the drive (for its
+        effort) consume it.
     rig/performance : diagnostic_msgs/DiagnosticArray, 1 Hz
         As ``twin/performance`` (levels, counters; drive-stream, catch-up and divergence
         policies: :mod:`drill_twin.nodes.model_node`).
