@@ -7,9 +7,9 @@ import pytest
 from drill_twin.cli.main import main
 from drill_twin.config import Config, ConfigError
 from drill_twin.model.stability import (growth_rate, whirl_threshold,
-                                       whirl_threshold_closed_form)
+                                        whirl_threshold_closed_form)
 from drill_twin.studies.sweep import (COLUMNS, SweepSettings, case_config, expand_grid,
-                                   run_case, run_sweep)
+                                      run_case, run_sweep)
 
 RPM = math.pi / 30
 SETTINGS = SweepSettings(duration=60.0, transient=40.0)
