@@ -17,7 +17,7 @@ import argparse
 import math
 from pathlib import Path
 
-__all__ = ['add_parser', 'cmd_analyze']
+__all__ = ['add_parser', 'cmd_analyze', 'analyze_to_report']
 
 
 def _seconds(text: str) -> float:
@@ -32,7 +32,7 @@ def _seconds(text: str) -> float:
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
     """Register ``analyze`` with the ``drill-twin`` subcommand parser."""
-    from drill_twin.cli.main import positive_float as _positive
+    from drill_twin.cli.options import positive_float
     p = sub.add_parser(
         'analyze', help='orbit, spectra and forces of a recording (paper processing)',
         description='Analyse a ROS 2 MCAP recording as in the paper: 3rd-order Butterworth '
@@ -49,11 +49,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument('--skip', type=_seconds, metavar='S',
                    help='start-up transient discarded from the window start, s (default: '
                    'max(25 %% of the window, drive settling time), at most half the window)')
-    p.add_argument('--cutoff', type=_positive, default=20.0, metavar='HZ',
+    p.add_argument('--cutoff', type=positive_float, default=20.0, metavar='HZ',
                    help='low-pass cut-off, Hz (default 20, as in the paper)')
     p.add_argument('--order', type=int, default=3, metavar='N',
                    help='Butterworth order (default 3, as in the paper)')
-    p.add_argument('--clearance', type=_positive, metavar='M',
+    p.add_argument('--clearance', type=positive_float, metavar='M',
                    help='radial clearance for the orbit plot, m (default: configuration, '
                    '0.015)')
     p.set_defaults(func=cmd_analyze)
@@ -61,12 +61,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 def cmd_analyze(args: argparse.Namespace) -> int:
     """Run the analysis; package errors propagate to ``cli.main`` (exit status 2)."""
-    from drill_twin.analysis.offline import process
-    from drill_twin.analysis.report import format_text_summary, write_report
     from drill_twin.analysis.run import AnalysisSettings
-    from drill_twin.cli.progress import warnings_as_lines
     from drill_twin.errors import AnalysisError
-    from drill_twin.recording.dataset import load_recording
 
     settings = AnalysisSettings(cutoff_hz=args.cutoff, order=args.order, skip_s=args.skip,
                                 clearance_m=args.clearance)
@@ -76,10 +72,24 @@ def cmd_analyze(args: argparse.Namespace) -> int:
     out = Path(args.out)
     if out.exists() and not out.is_dir():     # before minutes of loading, not after
         raise AnalysisError(f'output {args.out!r} exists and is not a directory')
-    runs = []
-    with warnings_as_lines('drill-twin analyze'):
-        for path in [args.file] + ([args.compare] if args.compare else []):
-            runs.append(process(load_recording(path, args.start, args.end), settings))
-    doc = write_report(args.out, runs)
-    print(format_text_summary(doc))
+    analyze_to_report([args.file] + ([args.compare] if args.compare else []), args.out,
+                      settings, args.start, args.end)
     return 0
+
+
+def analyze_to_report(paths: list, out, settings, start: float | None = None,
+                      end: float | None = None) -> dict:
+    """Analyse recordings side by side into the report directory ``out``; print the summary.
+
+    ``settings`` is an :class:`~drill_twin.analysis.run.AnalysisSettings`; ``start`` /
+    ``end`` (s from each recording's start) bound the window. Returns the summary dict.
+    """
+    from drill_twin.analysis.offline import process
+    from drill_twin.analysis.report import format_text_summary, write_report
+    from drill_twin.cli.progress import warnings_as_lines
+    from drill_twin.recording.dataset import load_recording
+    with warnings_as_lines('drill-twin analyze'):
+        runs = [process(load_recording(path, start, end), settings) for path in paths]
+    doc = write_report(out, runs)
+    print(format_text_summary(doc))
+    return doc

@@ -25,7 +25,7 @@ def cmd_import(args: argparse.Namespace) -> int:
     prepared = prepare(args.file, mapping)           # every check before the file opens
     with McapRecorder(args.out, overwrite=args.overwrite, flush_interval_s=None) as rec:
         counts = import_file(args.file, mapping, rec, prepared)
-    from drill_twin.cli.main import print_recording_summary
+    from drill_twin.cli.simulate import print_recording_summary
     print(f'wrote {args.out}: {sum(counts.values())} messages from {args.file}')
     print_recording_summary(args.out)
     return 0

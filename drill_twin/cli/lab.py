@@ -30,7 +30,7 @@ MEASURED_TOPICS = ('/drive/command', '/drive/state', '/rig/accel', '/rig/torque'
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
-    from drill_twin.cli.main import add_speed_options, positive_float
+    from drill_twin.cli.options import add_speed_options, positive_float
     p = sub.add_parser(
         'lab', help='run the simulated lab (drive, rig, DAQ, twin, analysis, recorder)',
         description=__doc__.split('\n\n')[1])
@@ -55,7 +55,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help='replay speed factor (with --replay)')
     p.add_argument('--executor', choices=('events', 'single', 'multi'), default='events')
     p.add_argument('--domain-id', type=int, metavar='N',
-                   help='ROS_DOMAIN_ID for this lab (default: the environment\'s)')
+                   help="ROS_DOMAIN_ID for this lab (default: the environment's)")
     p.set_defaults(func=cmd_lab)
 
 
@@ -81,7 +81,7 @@ def cmd_lab(args: argparse.Namespace) -> int:
     if args.replay:
         result = _run_replay(args)
     else:
-        from drill_twin.cli.main import profile_from_args
+        from drill_twin.cli.options import profile_from_args
         from drill_twin.studies.simulate import check_profile
         cfg = Config()
         profile = profile_from_args(args, cfg, args.duration)
@@ -89,11 +89,10 @@ def cmd_lab(args: argparse.Namespace) -> int:
         result = _run_live(args, profile)
     _print_result(result)
     if args.record and not args.no_report:
-        from drill_twin.cli.main import main as cli_main
+        from drill_twin.analysis.run import AnalysisSettings
+        from drill_twin.cli.analyze import analyze_to_report
         report = args.report or str(Path(args.record).with_suffix('')) + '_report'
-        rc = cli_main(['analyze', args.record, '--out', report])
-        if rc != 0:
-            return rc
+        analyze_to_report([args.record], report, AnalysisSettings())
         print(f'report: {report}/report.md')
     return 0
 
@@ -133,7 +132,6 @@ def _spin(executor, until, timeout: float) -> bool:
 
 def _run_live(args, profile) -> dict:
     import rclpy
-    from rclpy.parameter import Parameter
 
     from drill_twin.nodes.runtime import make_executor
     from drill_twin.nodes.operator import OperatorNode, PerformanceMonitor
@@ -153,9 +151,7 @@ def _run_live(args, profile) -> dict:
         add(AccelerometerNode(context=ctx, parameter_overrides=_sensor_overrides(args)))
         add(StrainGaugeNode(context=ctx, parameter_overrides=_sensor_overrides(args)))
         add(TwinNode(context=ctx, parameter_overrides=common + _overrides(args.twin_set)))
-        analysis = _analysis_node(ctx)
-        if analysis is not None:
-            add(analysis)
+        add(_analysis_node(ctx))
         monitor = add(PerformanceMonitor(context=ctx))
         # let the recorder and every subscriber discover the publishers first
         _spin(executor, lambda: False, 1.5 if recorder else 0.5)
@@ -213,11 +209,9 @@ def _sensor_overrides(args) -> list:
 
 
 def _analysis_node(ctx, sim_time: bool = False):
-    try:
-        from drill_twin.nodes.analysis import AnalysisNode
-    except ImportError:
-        return None
     from rclpy.parameter import Parameter
+
+    from drill_twin.nodes.analysis import AnalysisNode
     overrides = [Parameter('use_sim_time', value=True)] if sim_time else []
     return AnalysisNode(context=ctx, parameter_overrides=overrides)
 
@@ -248,9 +242,7 @@ def _run_replay(args) -> dict:
                      + _overrides(args.twin_set)))
         monitor = add(PerformanceMonitor(prefixes=('twin',), context=ctx,
                                          parameter_overrides=[sim]))
-        analysis = _analysis_node(ctx, sim_time=True)
-        if analysis is not None:
-            add(analysis)
+        add(_analysis_node(ctx, sim_time=True))
         replay = add(ReplayNode(context=ctx, parameter_overrides=[
             Parameter('file', value=str(args.replay)), Parameter('clock', value=True),
             Parameter('rate', value=float(args.rate)),

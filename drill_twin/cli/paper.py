@@ -6,10 +6,10 @@ from pathlib import Path
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
-    from drill_twin.cli.main import add_config_options, positive_float
+    from drill_twin.cli.options import add_config_options, positive_float
     p = sub.add_parser(
         'paper', help="reproduce the paper's figures (orbits, mud forces, spectra)",
-        description='Simulate the shipped configuration at the paper\'s two drive speeds '
+        description="Simulate the shipped configuration at the paper's two drive speeds "
         '(50 and 100 rpm, with mud), from rest, and analyse both runs side by side with the '
         "paper's processing (3rd-order Butterworth 20 Hz, PSD): orbit (Fig. 5), mud force "
         '(Fig. 6), spectra (Figs. 7-8), summary.json and report.md in --out.')
@@ -29,27 +29,25 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def cmd_paper(args: argparse.Namespace) -> int:
-    from drill_twin.cli.main import main as cli_main
+    from drill_twin.analysis.run import AnalysisSettings
+    from drill_twin.cli.analyze import analyze_to_report
+    from drill_twin.cli.simulate import simulate_to_file
+    from drill_twin.config import load_config, parse_set
+    from drill_twin.contract.units import RPM
+    from drill_twin.model.profile import SpeedProfile
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    cfg = load_config(args.config, {'sensors.rate': args.rate, **parse_set(args.set)})
     runs = []
     for rpm in (50, 100):
         path = out / f'sim_{rpm}rpm.mcap'
-        argv = ['simulate', '--duration', str(args.duration), '--speed-rpm', str(rpm),
-                '--set', f'sensors.rate={args.rate}', '--drive-rate', str(args.rate / 5),
-                '--out', str(path), '--overwrite',
-                '--no-progress']
-        if args.config:
-            argv += ['--config', args.config]
-        for item in args.set:
-            argv += ['--set', item]
-        rc = cli_main(argv)
-        if rc:
-            return rc
+        simulate_to_file(cfg, SpeedProfile.constant(rpm * RPM), args.duration, str(path),
+                         overwrite=True, drive_rate=args.rate / 5, progress=False)
         runs.append(path)
-    rc = cli_main(['analyze', str(runs[0]), '--compare', str(runs[1]), '--skip',
-                   str(args.skip), '--out', str(out)])
-    if not args.keep_recordings:
-        for path in runs:
-            path.unlink(missing_ok=True)
-    return rc
+    try:
+        analyze_to_report([str(p) for p in runs], str(out), AnalysisSettings(skip_s=args.skip))
+    finally:
+        if not args.keep_recordings:
+            for path in runs:
+                path.unlink(missing_ok=True)
+    return 0

@@ -5,7 +5,7 @@ import argparse
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
-    from drill_twin.cli.main import positive_float
+    from drill_twin.cli.options import positive_float
     p = sub.add_parser(
         'replay', help='republish a recording (MCAP or rosbag2 bag directory)',
         description='Republish the recorded topics with their original timing (the ROS '

@@ -6,7 +6,7 @@ from pathlib import Path
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
-    from drill_twin.cli.main import add_config_options, positive_float
+    from drill_twin.cli.options import add_config_options, positive_float
     p = sub.add_parser(
         'sweep', help='parametric study over a grid of parameter keys',
         description='Run the model over the product of --grid axes (any parameter key of '
@@ -39,7 +39,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def cmd_sweep(args: argparse.Namespace) -> int:
-    from drill_twin.cli.main import config_from_args
+    from drill_twin.cli.options import config_from_args
     from drill_twin.cli.progress import ProgressBar
     from drill_twin.studies.sweep import SweepSettings, expand_grid, run_sweep
     cfg = config_from_args(args)
