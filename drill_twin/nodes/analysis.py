@@ -20,11 +20,10 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from sensor_msgs.msg import Imu, JointState
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 
-from drill_twin.config import param_metadata
 from drill_twin.contract import DRIVE_JOINT, ROTOR_JOINTS
 from drill_twin.errors import ConfigError, DrillTwinError
 from drill_twin.analysis.live import (AnalysisResult, AnalysisSettings, ERROR, LiveAnalyzer,
-                                  OK, PSD_ROWS, settings_specs, WARN)
+                                      OK, PSD_ROWS, settings_specs, WARN)
 from drill_twin.contract.stamps import set_stamp, stamp_to_ns
 from drill_twin.nodes.qos import reliable, STATE_QOS
 from drill_twin.nodes.runtime import run_nodes
@@ -108,9 +107,7 @@ class AnalysisNode(Node):
 
     def __init__(self, node_name: str = 'analysis', **kwargs: Any) -> None:
         super().__init__(node_name, **kwargs)
-        extras = {name: (default, param_metadata(md['unit'], md['lo'], md['hi'],
-                                                 desc=md['desc'], lo_open=md['lo_open']))
-                  for name, (default, md) in settings_specs().items()}
+        extras = settings_specs()
         self.params = NodeParameters(self, sections=(), extras=extras,
                                      on_change=self._on_params)
         self.add_on_set_parameters_callback(self._check_cutoff)
