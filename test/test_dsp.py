@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from scipy import signal
 
-from drill_twin.signals import dsp, spectra
+from drill_twin.signals import dsp, metrics, spectra
 from drill_twin.errors import AnalysisError
 
 FS = 1000.0
@@ -384,3 +384,44 @@ def test_integration_rejects_bad_input():
         dsp.integrate_acceleration(np.zeros(5000), FS, highpass=600)
     v, d = dsp.integrate_acceleration(np.zeros(100), FS, highpass=None)
     assert not d.any()
+
+
+# ------------------------------------------------------------------ Welch settings, whirl, metrics
+
+def test_welch_segments_are_the_psd_defaults():
+    assert spectra.welch_segments(FS) == (10000, 5000)              # 10 s, 0.1 Hz bins
+    assert spectra.welch_segments(FS, 8001) == (8001, 4000)         # shortened to the record
+    assert spectra.welch_segments(200.0, None, 4.0, 0.75) == (800, 600)
+    x = RNG.standard_normal(30000)
+    f, p = spectra.psd(x, FS)
+    f2, p2 = spectra.psd(x, FS, nperseg=10000, noverlap=5000)
+    np.testing.assert_array_equal(p, p2)
+
+
+@pytest.mark.parametrize('sense', [1.0, -1.0])
+def test_whirl_psd_puts_forward_whirl_at_positive_frequency(sense):
+    t = _t(30)
+    x, y = 3e-3 * np.cos(2 * np.pi * 0.83 * t), sense * 3e-3 * np.sin(2 * np.pi * 0.83 * t)
+    f, p = spectra.whirl_psd(x, y, FS)
+    assert np.all(np.diff(f) > 0)
+    w = metrics.whirl_metrics(f, p)
+    assert w.peak_frequency_hz == pytest.approx(sense * 0.83, abs=0.01)
+    assert w.forward_power_fraction == pytest.approx(1.0 if sense > 0 else 0.0, abs=1e-6)
+    with pytest.raises(AnalysisError, match='same length'):
+        spectra.whirl_psd(x, y[:-1], FS)
+
+
+def test_spectrum_metrics_ignore_the_low_frequency_floor():
+    t = _t(60)
+    drift = 5.0 * np.sin(2 * np.pi * 0.1 * t)                      # at the floor: drift
+    f, p = spectra.psd(np.c_[drift + np.sin(2 * np.pi * 0.83 * t), drift], FS)
+    sm = metrics.spectrum_metrics(f, p, 0.83, n_peaks=3, n_harmonics=2)
+    assert sm.dominant_frequency_hz == pytest.approx(0.83, abs=0.01)
+    assert all(fp > spectra.LOW_FREQUENCY_FLOOR_HZ for fp, _ in sm.peaks)
+    assert sm.synchronous_ratio > 0.99 and len(sm.harmonic_shares) == 2
+    # a drive slower than the floor has no synchronous ratio (and no error)
+    slow = metrics.spectrum_metrics(f, p, 0.15)
+    assert math.isnan(slow.synchronous_ratio) and slow.harmonic_shares == ()
+    assert math.isnan(metrics.spectrum_metrics(f, p, None).synchronous_ratio)
+    assert metrics.sync_frequency(0.0) is None
+    assert metrics.sync_frequency(-2 * math.pi) == pytest.approx(1.0)
