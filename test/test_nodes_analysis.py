@@ -87,7 +87,7 @@ def spin_until(ex, predicate, timeout: float) -> bool:
 def publish_orbit(ex, node, pubs, seconds: float, nan_at=()) -> int:
     """Publish a 0.83 Hz forward whirl (accel + truth) and a 50 rpm drive state."""
     imu, truth, drive = Imu(), JointState(), JointState()
-    imu.header.frame_id = 'stator'
+    imu.header.frame_id = 'chuck'                 # not the default: passed through
     truth.name = ['rotor_x', 'rotor_y', 'rotor_twist']
     drive.name = ['top_drive']
     n = int(seconds * FS)
@@ -124,8 +124,9 @@ def test_psd_peaks_at_drive_frequency_and_metrics_arrive(lab):
     ex, node, _, pubs, got = lab
     n = publish_orbit(ex, node, pubs, 11.0)
     assert len(got['filtered']) > 0
-    for box in got.values():
-        box.clear()
+    for key, box in got.items():
+        if key != 'filtered':
+            box.clear()
     # two passes: the second one sees a stream that has stopped
     assert spin_until(ex, lambda: got['psd'] and got['metrics'] and len(got['diag']) > 1,
                       5.0)
@@ -154,6 +155,10 @@ def test_psd_peaks_at_drive_frequency_and_metrics_arrive(lab):
     assert 'no new samples' in diag.message
     # The filtered stream: one Vector3Stamped per sample, same stamp and frame.
     assert node.core.accel['rig_accel'].filtered.counts['accepted'] == n
+    filtered = got['filtered']
+    assert [m.header.stamp.sec * NS + m.header.stamp.nanosec for m in filtered] == \
+        [T0 + int(k * NS / FS) for k in range(n)]
+    assert {m.header.frame_id for m in filtered} == {'chuck'}
 
 
 def test_nan_samples_are_counted_not_fatal(lab):

@@ -4,8 +4,7 @@ from __future__ import annotations
 import math
 
 import pytest
-
-rclpy = pytest.importorskip('rclpy')
+import rclpy
 
 from rcl_interfaces.msg import Log  # noqa: E402
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy  # noqa: E402

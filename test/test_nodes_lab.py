@@ -4,8 +4,6 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-rclpy = pytest.importorskip('rclpy')
-
 from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
 from geometry_msgs.msg import WrenchStamped  # noqa: E402
 from sensor_msgs.msg import Imu, JointState  # noqa: E402
@@ -43,26 +41,33 @@ def test_accelerometer_publishes_every_daq_sample_with_frame_and_covariance(lab)
     gauge = lab.add(StrainGaugeNode)
     probe = lab.probe()
     imus = collect(probe, Imu, 'rig/accel')
+    clock = probe.get_clock()
+    arrivals = []                                    # (receipt time, stamp) of each sample
+    probe.create_subscription(Imu, 'rig/accel', lambda m: arrivals.append(
+        (clock.now().nanoseconds, stamp_to_ns(m.header.stamp))), 2000)
     torques = collect(probe, WrenchStamped, 'rig/torque')
     drive_states = collect(probe, JointState, 'drive/state')
     truth = collect(probe, JointState, 'rig/truth')
     command(lab, probe, 5.236)
     assert lab.spin_until(lambda: len(imus) > 100, 5.0)
-    first = len(imus)
-    clock = probe.get_clock()
-    t_start = clock.now().nanoseconds
+    first = len(arrivals)
     lab.spin_for(2.0)
-    elapsed = (clock.now().nanoseconds - t_start) / 1e9
     stamps = np.array([stamp_to_ns(m.header.stamp) for m in imus])
     # no sample lost or duplicated: stamps on the 1 ms grid, consecutive
     assert np.all(np.diff(stamps) == 1_000_000)
     # the published rate, by the stamps: exactly the DAQ rate (consecutive on the grid)
     assert (stamps[-1] - stamps[0]) / (len(stamps) - 1) == pytest.approx(1e9 / RATE)
-    # and delivery keeps up with the wall clock. Samples come in blocks of 20 and a loaded
-    # 2-core machine delays a block or more (CI once measured 918/s), so the bound only
-    # catches a node that publishes at a wrong rate or stalls: within 25 %
-    rate = (len(imus) - first) / elapsed
-    assert rate == pytest.approx(RATE, rel=0.25)
+    # and the stamps keep pace with the clock they are paced to: the median lag (receipt
+    # minus stamp) of the second second equals that of the first. Blocks of 20 samples and
+    # a loaded machine's scheduling delay single arrivals, not the median of ~1000; a node
+    # delivering 10 % slow adds 0.1 s of lag per second, one 5 % fast is ahead of the clock
+    recv, stamp = np.array(arrivals[first:], dtype=np.int64).T
+    half = len(recv) // 2
+    lag = (recv - stamp) / 1e9
+    spacing = (np.median(recv[half:]) - np.median(recv[:half])) / 1e9
+    pace = 1 - (np.median(lag[half:]) - np.median(lag[:half])) / spacing
+    assert pace == pytest.approx(1.0, abs=0.05), (pace, spacing)
+    assert lag.min() > 0                             # never stamped ahead of the clock
     m = imus[-1]
     assert m.header.frame_id == 'stator'
     assert m.orientation_covariance[0] == -1.0 and m.angular_velocity_covariance[0] == -1.0
@@ -114,10 +119,17 @@ def test_twin_follows_a_drive_speed_change(lab):
     assert np.all(np.diff(stamps) == 10_000_000)
     assert list(states[-1].name) == ['rotor_x', 'rotor_y', 'rotor_twist']
     assert lab.spin_until(lambda: len(perf) >= 2, 3.0)
-    values = {kv.key: float(kv.value) for kv in perf[-1].status[0].values}
-    # keeping up (a stalled twin reads ~0); loose, as one 1 s window on a loaded machine
-    # can end before a delayed tick
-    assert values['real_time_factor'] > 0.5
+    prev, values = ({kv.key: float(kv.value) for kv in d.status[0].values} for d in perf[-2:])
+    # the real-time factor of the last window, by the model's accounting: the model never
+    # runs ahead of the clock, and over a window it advances by the window's length plus
+    # the backlog it started with less the one it ends with (exact up to the 6 digits
+    # published and the microseconds between two clock reads); keeping up, both backlogs
+    # are small, which bounds the factor both ways
+    elapsed = (stamp_to_ns(perf[-1].header.stamp) - stamp_to_ns(perf[-2].header.stamp)) / 1e9
+    assert values['backlog_skips'] == prev['backlog_skips'] == 0
+    assert 0 <= prev['backlog_s'] < 0.2 and 0 <= values['backlog_s'] < 0.2, (prev, values)
+    assert values['real_time_factor'] * elapsed == pytest.approx(
+        elapsed + prev['backlog_s'] - values['backlog_s'], abs=2e-3)
     assert values['drive_speed_rad_s'] == pytest.approx(10.472, abs=1e-3)
     assert values['latency_worst_s'] < 0.5
 

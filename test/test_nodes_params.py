@@ -5,8 +5,6 @@ import math
 
 import pytest
 
-rclpy = pytest.importorskip('rclpy')
-
 from rcl_interfaces.msg import Parameter as ParameterMsg  # noqa: E402
 from rcl_interfaces.msg import ParameterType, ParameterValue  # noqa: E402
 from rcl_interfaces.srv import DescribeParameters, SetParameters  # noqa: E402

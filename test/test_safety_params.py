@@ -16,8 +16,6 @@ import math
 import numpy as np
 import pytest
 
-rclpy = pytest.importorskip('rclpy')
-
 from hypothesis import HealthCheck, given, settings  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
 from rcl_interfaces.msg import Parameter as ParameterMsg  # noqa: E402

@@ -16,8 +16,6 @@ import time
 import numpy as np
 import pytest
 
-rclpy = pytest.importorskip('rclpy')
-
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus  # noqa: E402
 from rclpy.parameter import Parameter  # noqa: E402
 from sensor_msgs.msg import JointState  # noqa: E402
@@ -145,12 +143,18 @@ def test_a_stalled_executor_is_skipped_once_counted_and_the_twin_resumes_real_ti
     assert 1.5e9 < gaps.max() < 2.1e9                     # ~2 s less the block kept
     skipped = [d for d in perf[n_perf:] if values(d)['backlog_skips'] == 1]
     assert skipped and any('backlog skip' in d.status[0].message for d in skipped)
-    last = values(perf[-1])
-    # back at real time after the skip: the last 1 s window ran the model near the clock
-    # (a twin that did not resume shows ~0; a loaded CI machine measured 0.77 once, as
-    # one 1 s window can end before a delayed tick, so the bound is generous)
-    assert last['real_time_factor'] > 0.5
-    assert last['latency_worst_s'] < 0.1 and last['backlog_s'] < 0.1
+    prev, last = values(perf[-2]), values(perf[-1])
+    # back at real time after the skip. By the model's accounting the last window's
+    # real-time factor is (window + backlog at its start - backlog at its end) / window:
+    # exact (to the 6 digits published and the microseconds between two clock reads), so
+    # with both backlogs small the factor is bounded both ways; a twin that did not
+    # resume keeps a growing backlog, one ahead of the clock a negative one
+    elapsed = (stamp_to_ns(perf[-1].header.stamp) - stamp_to_ns(perf[-2].header.stamp)) / 1e9
+    assert last['backlog_skips'] == prev['backlog_skips'] == 1
+    assert last['real_time_factor'] * elapsed == pytest.approx(
+        elapsed + prev['backlog_s'] - last['backlog_s'], abs=2e-3)
+    assert 0 <= prev['backlog_s'] < 0.1, prev
+    assert last['latency_worst_s'] < 0.1 and 0 <= last['backlog_s'] < 0.1
     assert 'backlog skip' not in perf[-1].status[0].message
 
 
