@@ -11,9 +11,9 @@ feeds which topic field, with its unit::
       /drive/state: {velocity: {column: speed, unit: rpm}}        # angle integrated if absent
       /rig/truth:   {x: {column: dx, unit: mm}, y: {column: dy, unit: mm}}
 
-Each field takes ``unit`` (one of ``contract.units.INPUT_UNITS`` for its quantity: that of
-the contract column it feeds) and optionally ``scale``
-(a calibration factor applied before the unit conversion, e.g. V -> g). Errors name the
+Each field feeds one contract column (:data:`FIELDS`) and takes ``unit`` (one of
+``contract.units.INPUT_UNITS`` for the column's quantity) and optionally ``scale`` (a
+calibration factor applied before the unit conversion, e.g. V -> g). Errors name the
 mapping entry, the column and what was expected.
 """
 from __future__ import annotations
@@ -36,7 +36,7 @@ from drill_twin.errors import DrillTwinError
 #: Stamps must fit builtin_interfaces/Time (int32 seconds) and MCAP (unsigned) log times.
 MAX_STAMP_NS = (2 ** 31 - 1) * NS_PER_S
 
-# topic -> mapping field -> the contract column it fills
+#: topic -> mapping field -> the contract column it fills
 FIELDS: dict[str, dict[str, str]] = {
     '/rig/accel': {'x': 'ax', 'y': 'ay'},
     '/twin/accel': {'x': 'ax', 'y': 'ay'},
