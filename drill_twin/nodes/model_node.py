@@ -48,10 +48,9 @@ error and makes the next diagnostics status ERROR. Parameters that cannot run in
 time at all are refused up front: ``solver.dt`` must not need more than
 ``MAX_RK4_STEPS_PER_S`` RK4 steps per second of model time.
 
-Tick rate 50 Hz (20 samples a block at 1 kHz), from ``bench/bench_nodes.py`` on 2 CPUs
-(lab CPU-s per s / worst twin latency): 20 Hz 0.27 / 32 ms, 50 Hz 0.26-0.29 / 11-26 ms,
-100 Hz 0.36 / 11 ms, 200 Hz 0.41 / 11 ms with overruns. The latency floor (~10 ms) is
-the drive's 100 Hz state period, which the model never runs ahead of.
+Tick rate 50 Hz (20 samples a block at 1 kHz): the CPU / latency trade-off measured with
+``bench/bench_nodes.py`` is in ``bench/README.md``. The latency floor (~10 ms) is the
+drive's 100 Hz state period, which the model never runs ahead of.
 
 Performance (``<prefix>/performance``, diagnostic_msgs/DiagnosticArray, 1 Hz): level
 ERROR after a divergence in the window, WARN while the drive is stale, while falling

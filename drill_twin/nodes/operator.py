@@ -13,12 +13,14 @@ import math
 import time
 from typing import Any, Optional
 
+from diagnostic_msgs.msg import DiagnosticArray
+import numpy as np
 from rclpy.node import Node
 from std_msgs.msg import Float64
 from std_srvs.srv import SetBool
 
 from drill_twin.model.profile import SpeedProfile
-from drill_twin.nodes.qos import COMMAND_QOS
+from drill_twin.nodes.qos import COMMAND_QOS, reliable
 
 
 class OperatorNode(Node):
@@ -88,8 +90,6 @@ class PerformanceMonitor(Node):
 
     def __init__(self, prefixes=('rig', 'twin'), **kwargs: Any):
         super().__init__(kwargs.pop('node_name', 'performance_monitor'), **kwargs)
-        from diagnostic_msgs.msg import DiagnosticArray
-        from drill_twin.nodes.qos import reliable
         self.windows: dict[str, list[dict]] = {p: [] for p in prefixes}
         for prefix in prefixes:
             self.create_subscription(DiagnosticArray, f'{prefix}/performance',
@@ -106,7 +106,6 @@ class PerformanceMonitor(Node):
             self.windows[prefix].append(values)
 
     def summary(self) -> dict[str, dict[str, float]]:
-        import numpy as np
         out = {}
         for prefix, wins in self.windows.items():
             steady = wins[1:] or wins
