@@ -114,6 +114,7 @@ def run_simulation(cfg: Config, duration: float, sink: Sink, *,
         counts[topic] += 1
 
     cmd_times = list(profile.command_times(duration))
+    command = encoder('/drive/command', ('command',))
     block = max(1, int(round(block_s * fs)))
     done = 0
     radius = np.empty(n_total)
@@ -129,8 +130,8 @@ def run_simulation(cfg: Config, duration: float, sink: Sink, *,
         block_end_s = (done + n) / fs
         while cmd_times and cmd_times[0] < block_end_s:
             tc = cmd_times.pop(0)
-            put('/drive/command', {'data': float(profile.at(tc))},
-                start_ns + seconds_to_ns(tc))
+            t_cmd = start_ns + seconds_to_ns(tc)
+            put('/drive/command', command(t_cmd, (float(profile.at(tc)),)), t_cmd)
         _emit_block(put, out, a, tq, t_ns, frame, accel.variance, done, drive_every)
         radius[done:done + n] = np.hypot(out.x, out.y)
         contact[done:done + n] = out.normal_force > 0
