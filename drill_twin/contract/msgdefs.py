@@ -1,31 +1,22 @@
 """Embedded ROS 2 Jazzy message definitions and rosbag2-style ``ros2msg`` schema text.
 
-Recordings must carry the *complete* definition of every type they contain, so Foxglove,
-PlotJuggler, rosbags and ``mcap_ros2`` can decode them without a ROS installation. The
-``.msg`` files in ``msgdefs/`` are verbatim copies of the Jazzy interface files (a test
-compares them byte for byte with an installed ROS when one is present); this module only
-reads them, so ``core`` never imports ``rclpy`` or a ``*_msgs`` package.
-
-:func:`schema_text` reproduces rosbag2's ``LocalMessageDefinitionSource::get_full_text``
-(rosbag2_cpp, Jazzy): the root definition verbatim, then, depth first and in sorted order
-of the dependency names found in each definition, every dependency not yet emitted as::
-
-    "\\n" + "=" * 80 + "\\n" + "MSG: pkg/Type\\n" + <verbatim .msg text>
-
-Dependency names are spelled as rosbag2 spells them: ``pkg/Type`` (no ``/msg/``), with
-unqualified field types resolved against the enclosing package.
+The ``.msg`` files in ``msgdefs/`` are verbatim copies of the Jazzy interface files, so
+recordings carry complete definitions without a ROS installation. :func:`schema_text`
+reproduces rosbag2's ``LocalMessageDefinitionSource::get_full_text`` (rosbag2_cpp, Jazzy):
+the root definition verbatim, then each dependency once (depth first, in sorted order,
+spelled ``pkg/Type``), each after ``"\\n" + "=" * 80 + "\\nMSG: pkg/Type\\n"``.
 """
 from __future__ import annotations
 
 import functools
 from importlib import resources
 import re
-from typing import NamedTuple, Optional
+from typing import Callable, NamedTuple, Optional
 
 from drill_twin.errors import RecordingError
 
-__all__ = ['FieldDef', 'SEPARATOR', 'message_fields', 'msg_text', 'normalize_type_name',
-           'schema_text', 'type_hash', 'type_names']
+__all__ = ['FieldDef', 'SEPARATOR', 'full_text', 'message_fields', 'msg_text',
+           'normalize_type_name', 'schema_text', 'type_hash', 'type_names']
 
 #: The delimiter line rosbag2 places before each dependency (exactly 80 '=' characters).
 SEPARATOR = '=' * 80
@@ -152,22 +143,48 @@ def schema_text(type_name: str) -> str:
         The root definition followed by each transitive dependency once, each preceded by
         a newline, a line of 80 ``=`` and a ``MSG: pkg/Type`` line.
     """
-    root = normalize_type_name(type_name)
+    return full_text(normalize_type_name(type_name), msg_text)
+
+
+def full_text(type_name: str, lookup: Callable[[str], Optional[str]]) -> Optional[str]:
+    """The ``ros2msg`` schema text of ``type_name`` built from the ``.msg`` texts of ``lookup``.
+
+    The layout of :func:`schema_text`, for any source of definitions: the live recorder
+    passes the installed ``share/<pkg>/msg`` files for types that are not embedded, so its
+    schemas follow the same dependency rule as the embedded ones.
+
+    Parameters
+    ----------
+    type_name : str
+        ``pkg/msg/Type``.
+    lookup : callable
+        ``lookup('pkg/msg/Type')`` -> the verbatim ``.msg`` text, or None if unknown.
+
+    Returns
+    -------
+    str or None
+        None if any definition is missing.
+    """
     seen: set[str] = set()
 
-    def append_recursive(name: str, depth: int) -> str:
+    def append_recursive(name: str, depth: int) -> Optional[str]:
         if depth <= 0:
-            msg = f'message definition of {root} nests too deeply'
+            msg = f'message definition of {type_name} nests too deeply'
             raise RecordingError(msg)
-        text = msg_text(name)
+        text = lookup(name if name.count('/') == 2 else name.replace('/', '/msg/', 1))
+        if text is None:
+            return None
         result = text
         for dep in _dependencies(text, name.split('/')[0]):
             if dep not in seen:
                 seen.add(dep)
-                result += f'\n{SEPARATOR}\nMSG: {dep}\n' + append_recursive(dep, depth - 1)
+                sub = append_recursive(dep, depth - 1)
+                if sub is None:
+                    return None
+                result += f'\n{SEPARATOR}\nMSG: {dep}\n' + sub
         return result
 
-    return append_recursive(root, 50)
+    return append_recursive(type_name, 50)
 
 
 def type_hash(type_name: str) -> str:

@@ -1,7 +1,7 @@
 """Live MCAP recorder: raw (serialised) subscriptions written as they arrive.
 
 RecorderNode records every discovered topic (default) or a selection to a ROS 2 MCAP file
-through :class:`drill_twin.recording.mcap_io.McapRecorder` (profile ``ros2``, ``cdr`` messages,
+through :class:`drill_twin.recording.writer.McapRecorder` (profile ``ros2``, ``cdr`` messages,
 ``ros2msg`` schemas with the full dependency text, zstd/lz4 chunks, summary and indexes,
 ``offered_qos_profiles`` per channel; DESIGN.md section 4).
 
@@ -89,6 +89,7 @@ from drill_twin.config import param_metadata
 from drill_twin.contract import msgdefs
 from drill_twin.errors import ConfigError, RecordingError
 from drill_twin.recording.writer import McapRecorder
+from drill_twin.nodes.messages import message_class
 from drill_twin.nodes.parameters import NodeParameters
 from drill_twin.nodes.qos import offered_qos_yaml, subscription_qos
 from drill_twin.nodes.runtime import run_nodes
@@ -99,12 +100,6 @@ _U32_MASK = 0xFFFFFFFF
 
 
 # ------------------------------------------------------------------ type definitions
-
-def _import_type(type_name: str) -> Any:
-    """``pkg/msg/Type`` -> the generated Python class (raises ImportError/AttributeError)."""
-    pkg, kind, name = type_name.split('/')
-    return getattr(importlib.import_module(f'{pkg}.{kind}'), name)
-
 
 def _share_dirs(pkg: str) -> list[Path]:
     """Candidate ``share/<pkg>`` directories: the ament index, then the wheel's prefix."""
@@ -122,52 +117,36 @@ def _share_dirs(pkg: str) -> list[Path]:
     return out
 
 
-def _installed_msg_text(type_name: str) -> Optional[str]:
+def _installed_file(type_name: str, suffix: str) -> Optional[Path]:
+    """``share/<pkg>/msg/<Type><suffix>`` of an installed interface package, or None."""
     pkg, _, name = type_name.split('/')
     for share in _share_dirs(pkg):
-        path = share / 'msg' / f'{name}.msg'
+        path = share / 'msg' / f'{name}{suffix}'
         if path.is_file():
-            return path.read_bytes().decode('utf-8')
+            return path
     return None
 
 
 def installed_definition(type_name: str) -> Optional[str]:
     """Full ``ros2msg`` text of a non-embedded type from the installed ``.msg`` files.
 
-    Same layout and dependency order as :func:`drill_twin.contract.msgdefs.schema_text`
-    (rosbag2's ``get_full_text``); None if any definition is missing.
+    Built by :func:`drill_twin.contract.msgdefs.full_text` (the layout and dependency
+    order of the embedded schemas, rosbag2's ``get_full_text``); None if any definition
+    is missing.
     """
-    seen: set[str] = set()
+    def text(name: str) -> Optional[str]:
+        path = _installed_file(name, '.msg')
+        return None if path is None else path.read_bytes().decode('utf-8')
 
-    def text_of(name: str, depth: int) -> Optional[str]:
-        full = name if name.count('/') == 2 else name.replace('/', '/msg/', 1)
-        text = _installed_msg_text(full)
-        if text is None or depth <= 0:
-            return None
-        result = text
-        # Same dependency rule as the embedded schemas (msgdefs' private helper).
-        for dep in msgdefs._dependencies(text, full.split('/')[0]):
-            if dep not in seen:
-                seen.add(dep)
-                sub = text_of(dep, depth - 1)
-                if sub is None:
-                    return None
-                result += f'\n{msgdefs.SEPARATOR}\nMSG: {dep}\n' + sub
-        return result
-
-    return text_of(type_name, 50)
+    return msgdefs.full_text(type_name, text)
 
 
 def _installed_type_hash(type_name: str) -> str:
-    pkg, _, name = type_name.split('/')
-    for share in _share_dirs(pkg):
-        path = share / 'msg' / f'{name}.json'
-        if path.is_file():
-            try:
-                return json.loads(path.read_text())['type_hashes'][0]['hash_string']
-            except (ValueError, KeyError, IndexError):
-                return ''
-    return ''
+    path = _installed_file(type_name, '.json')
+    try:
+        return json.loads(path.read_text())['type_hashes'][0]['hash_string'] if path else ''
+    except (ValueError, KeyError, IndexError):
+        return ''
 
 
 class _RawCallback:
@@ -324,7 +303,7 @@ class RecorderNode(Node):
         if not infos:
             return  # only subscribers so far: wait for a publisher and its QoS
         try:
-            msg_type = _import_type(type_name)
+            msg_type = message_class(type_name)
         except (ImportError, AttributeError, ValueError):
             self._warn_once(topic, f'not recording {topic}: type {type_name} cannot be '
                             'imported in Python')

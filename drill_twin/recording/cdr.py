@@ -20,7 +20,8 @@ from drill_twin.contract import msgdefs
 from drill_twin.contract.stamps import join_ns
 from drill_twin.errors import RecordingError
 
-__all__ = ['Layout', 'encoder', 'has_header', 'header_stamp_ns', 'layout']
+__all__ = ['JOINT_FIELDS', 'LAYOUT_TYPES', 'Layout', 'encoder', 'has_header', 'header_stamp_ns',
+           'layout']
 
 
 def encoder(type_name: str) -> Callable[[Any], bytes]:

@@ -17,10 +17,10 @@ import warnings
 import numpy as np
 from numpy.typing import NDArray
 
-from drill_twin.contract import TOPICS
+from drill_twin.contract import JOINT_COLUMNS, TOPICS
 from drill_twin.contract.stamps import seconds_to_ns
 from drill_twin.errors import AnalysisError
-from drill_twin.recording.extract import DatasetWarning, JOINT_COLUMNS, read_decoded, read_raw
+from drill_twin.recording.extract import DatasetWarning, read_decoded, read_raw
 from drill_twin.recording.format import PathLike
 from drill_twin.recording.reader import resolve_recording
 from drill_twin.recording.summary import summary

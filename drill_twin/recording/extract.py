@@ -1,11 +1,12 @@
-"""Messages -> columns: what the loader takes from each contract type, decoded or from CDR.
+"""Messages -> columns: the loader's two readers, from CDR bytes or decoded messages.
 
-One table of columns per type (column -> message field) serves both readers: the raw
-reader slices the fields out of the CDR bytes with a :class:`~drill_twin.recording.cdr.
-Layout` (topics whose layout changes, or that are not little-endian plain CDR, fall back
-to the decoder); the decoded reader takes them from ``mcap_ros2`` message objects.
-JointState columns are found by joint name (:data:`JOINT_COLUMNS`); a joint of another
-name ``j`` gives ``j.position``, ``j.velocity`` and ``j.effort``; an empty field is NaN.
+Columns are named by the contract's column maps (:data:`drill_twin.contract.CONTRACT`;
+other topics of a contract type get that type's columns). The raw reader slices them out
+of the CDR bytes with a :class:`~drill_twin.recording.cdr.Layout` (a topic whose layout
+changes, or that is not little-endian plain CDR, falls back to the decoder); the decoded
+reader takes them from ``mcap_ros2`` message objects. JointState columns are found by
+joint name; a joint ``j`` outside the contract gives ``j.position``, ``j.velocity`` and
+``j.effort``; an empty field is NaN.
 """
 from __future__ import annotations
 
@@ -18,33 +19,27 @@ import warnings
 import numpy as np
 from numpy.typing import NDArray
 
-from drill_twin.contract import DRIVE_JOINT, ROTOR_JOINTS
+from drill_twin.contract import CONTRACT, JOINT_COLUMNS
 from drill_twin.contract.stamps import join_ns_array, stamp_to_ns
 from drill_twin.errors import AnalysisError
 from drill_twin.recording import cdr
 from drill_twin.recording.reader import iter_messages, iter_raw
 
-__all__ = ['DatasetWarning', 'DecodedCollector', 'JOINT_COLUMNS', 'RawCollector',
-           'column_fields', 'read_decoded', 'read_raw']
+__all__ = ['DatasetWarning', 'DecodedCollector', 'RawCollector', 'column_fields',
+           'read_decoded', 'read_raw']
 
 FloatArray = NDArray[np.float64]
 
-#: Column names of the contract joints: joint -> (position, velocity, effort) column.
-JOINT_COLUMNS: dict[str, tuple[str, str, str]] = {
-    ROTOR_JOINTS[0]: ('x', 'xd', 'contact_fx'),
-    ROTOR_JOINTS[1]: ('y', 'yd', 'contact_fy'),
-    ROTOR_JOINTS[2]: ('twist', 'twist_rate', 'shaft_torque'),
-    DRIVE_JOINT: ('phi', 'omega', 'effort'),
+_JOINT_STATE = 'sensor_msgs/msg/JointState'
+#: type -> {column: field} for topics outside the contract (a contract type: its columns)
+_BY_TYPE: dict[str, dict[str, str]] = {
+    'std_msgs/msg/Float64': {'value': 'data'},
+    'geometry_msgs/msg/Vector3Stamped': {a: f'vector.{a}' for a in 'xyz'},
+    'geometry_msgs/msg/PointStamped': {a: f'point.{a}' for a in 'xyz'},
 }
-_XYZ = ('x', 'y', 'z')
-#: type -> {column: field}, for the types with a fixed set of columns.
-_COLUMNS: dict[str, dict[str, str]] = {
-    'sensor_msgs/msg/Imu': {f'a{a}': f'linear_acceleration.{a}' for a in _XYZ},
-    'geometry_msgs/msg/WrenchStamped': {**{f'f{a}': f'wrench.force.{a}' for a in _XYZ},
-                                        **{f't{a}': f'wrench.torque.{a}' for a in _XYZ}},
-    'geometry_msgs/msg/Vector3Stamped': {a: f'vector.{a}' for a in _XYZ},
-    'geometry_msgs/msg/PointStamped': {a: f'point.{a}' for a in _XYZ},
-}
+for _spec in CONTRACT.values():
+    if _spec.type != _JOINT_STATE:
+        _BY_TYPE.setdefault(_spec.type, {c.name: c.field for c in _spec.columns})
 
 
 class DatasetWarning(UserWarning):
@@ -53,14 +48,15 @@ class DatasetWarning(UserWarning):
 
 def column_fields(topic: str, type_name: str) -> Optional[dict[str, str]]:
     """``{column: field}`` of a fixed-column type; None for JointState and unread types."""
-    if type_name == 'std_msgs/msg/Float64':
-        return {'command' if topic == '/drive/command' else 'value': 'data'}
-    return _COLUMNS.get(type_name)
+    spec = CONTRACT.get(topic)
+    if spec is not None and spec.type == type_name != _JOINT_STATE:
+        return {c.name: c.field for c in spec.columns}
+    return _BY_TYPE.get(type_name)
 
 
 def _joint_column(joint: str, k: int) -> str:
-    named = JOINT_COLUMNS.get(joint)
-    return named[k] if named else f'{joint}.{cdr.JOINT_FIELDS[k]}'
+    named = JOINT_COLUMNS.get(joint, ())
+    return named[k] if k < len(named) else f'{joint}.{cdr.JOINT_FIELDS[k]}'
 
 
 class DecodedCollector:
@@ -78,7 +74,7 @@ class DecodedCollector:
         fields = column_fields(topic, type_name)
         self.names: list[str] = list(fields or ())
         self.extract: Any = None
-        if type_name == 'sensor_msgs/msg/JointState':
+        if type_name == _JOINT_STATE:
             self.extract = self._joint_row
         elif fields:
             get = operator.attrgetter(*fields.values())
@@ -143,12 +139,15 @@ class RawCollector:
             self.stamped = self.layout.stamped
             self.frame_id = self.layout.frame_id
             self.columns = self._columns(topic, type_name, self.layout)
+            self.ok = self.columns is not None
 
     @staticmethod
-    def _columns(topic: str, type_name: str, lay: cdr.Layout) -> dict[str, int]:
-        """Column -> row offset (-1: the message leaves the field empty)."""
+    def _columns(topic: str, type_name: str, lay: cdr.Layout) -> Optional[dict[str, int]]:
+        """Column -> row offset (-1: the message leaves the field empty); None: not sliced."""
         fields = column_fields(topic, type_name)
         if fields is not None:
+            if not all(f in lay.fields for f in fields.values()):
+                return None
             return {col: lay.fields[f] for col, f in fields.items()}
         columns: dict[str, int] = {}
         for k, fname in enumerate(cdr.JOINT_FIELDS):
