@@ -22,7 +22,8 @@ import numpy as np
 
 from drill_twin.analysis.run import RunAnalysis, Series
 
-__all__ = ['make_figures', 'envelope', 'MAX_LINE_POINTS', 'ORBIT_TAIL_S', 'RUN_COLOURS']
+__all__ = ['make_figures', 'envelope', 'new_figure', 'save_png', 'MAX_LINE_POINTS',
+           'ORBIT_TAIL_S', 'RUN_COLOURS']
 
 #: Longest line drawn as is (samples); longer ones are reduced to a min/max envelope.
 MAX_LINE_POINTS = 6000
@@ -62,13 +63,15 @@ def envelope(t: np.ndarray, y: np.ndarray, max_points: int = MAX_LINE_POINTS
     return t[idx], y[idx]
 
 
-def _figure(width: float, height: float) -> Figure:
+def new_figure(width: float, height: float) -> Figure:
+    """A figure of ``width`` x ``height`` inches on its own Agg canvas (no pyplot)."""
     fig = Figure(figsize=(width, height), dpi=DPI, layout='constrained')
     FigureCanvasAgg(fig)
     return fig
 
 
-def _save(fig: Figure, path: Path) -> None:
+def save_png(fig: Figure, path: Path) -> None:
+    """Write ``fig`` to ``path`` as PNG."""
     fig.savefig(path, dpi=DPI, format='png')
 
 
@@ -97,7 +100,7 @@ def orbit_figure(runs: Sequence[RunAnalysis], path: Path) -> bool:
     usable = [r for r in runs if 'disp_x' in r.series]
     if not usable:
         return False
-    fig = _figure(5.2 * len(runs), 5.6)
+    fig = new_figure(5.2 * len(runs), 5.6)
     axes = fig.subplots(1, len(runs), squeeze=False)[0]
     clearance = max(r.settings.clearance for r in runs)
     reach = clearance
@@ -139,7 +142,7 @@ def orbit_figure(runs: Sequence[RunAnalysis], path: Path) -> bool:
             handles.setdefault(lab, h)
     fig.legend(list(handles.values()), list(handles), loc='outside lower center',
                ncols=min(4, len(handles)), fontsize=8, frameon=False)
-    _save(fig, path)
+    save_png(fig, path)
     return True
 
 
@@ -158,7 +161,7 @@ def time_history_figure(runs: Sequence[RunAnalysis], path: Path) -> bool:
     rows = [row for row in _HISTORY_ROWS if any(row[1][0] in r.series for r in runs)]
     if not rows:
         return False
-    fig = _figure(6.5 * len(runs), 1.9 * len(rows) + 0.6)
+    fig = new_figure(6.5 * len(runs), 1.9 * len(rows) + 0.6)
     axes = fig.subplots(len(rows), len(runs), squeeze=False, sharex='col')
     for j, r in enumerate(runs):
         for i, (ylabel, names, scale, extra) in enumerate(rows):
@@ -178,7 +181,7 @@ def time_history_figure(runs: Sequence[RunAnalysis], path: Path) -> bool:
                 ax.legend(loc='upper right', fontsize=7, ncols=3)
         axes[0, j].set_title(f'{r.label} (grey: skipped start-up)', fontsize=9)
         axes[-1, j].set_xlabel('time from recording start (s)')
-    _save(fig, path)
+    save_png(fig, path)
     return True
 
 
@@ -197,7 +200,7 @@ def forces_figure(runs: Sequence[RunAnalysis], path: Path) -> bool:
             panels.append(('mud_force', '|mud force| (N), log scale', 'log'))
     if have_contact:
         panels.append(('contact_force', '|contact force| (N)', 'linear'))
-    fig = _figure(9.0, 2.2 * len(panels) + 0.6)
+    fig = new_figure(9.0, 2.2 * len(panels) + 0.6)
     axes = fig.subplots(len(panels), 1, squeeze=False, sharex=True)[:, 0]
     for ax, (name, ylabel, yscale) in zip(axes, panels):
         for j, r in enumerate(runs):
@@ -223,7 +226,7 @@ def forces_figure(runs: Sequence[RunAnalysis], path: Path) -> bool:
             ax.legend(loc='upper right', fontsize=7)
     axes[0].set_title('Drill-mud and stator-contact forces (filtered, zero phase)', fontsize=9)
     axes[-1].set_xlabel('time from recording start (s)')
-    _save(fig, path)
+    save_png(fig, path)
     return True
 
 
@@ -266,7 +269,7 @@ def psd_figure(runs: Sequence[RunAnalysis], path: Path) -> bool:
     if not rows:
         return False
     cutoff = max(r.settings.cutoff_hz for r in runs)
-    fig = _figure(6.0 * len(runs), 2.3 * len(rows) + 0.6)
+    fig = new_figure(6.0 * len(runs), 2.3 * len(rows) + 0.6)
     axes = fig.subplots(len(rows), len(runs), squeeze=False, sharex=True, sharey='row')
     for j, r in enumerate(runs):
         for i, (ylabel, names) in enumerate(rows):
@@ -301,7 +304,7 @@ def psd_figure(runs: Sequence[RunAnalysis], path: Path) -> bool:
         tops = [ax.get_ylim()[1] for ax in axes[i]]
         for ax in axes[i]:
             ax.set_ylim(max(tops) * 2e-10, max(tops))
-    _save(fig, path)
+    save_png(fig, path)
     return True
 
 
@@ -310,7 +313,7 @@ def spectrogram_figure(runs: Sequence[RunAnalysis], path: Path) -> bool:
     usable = [r for r in runs if r.spectrogram is not None]
     if not usable:
         return False
-    fig = _figure(6.5 * len(usable), 4.2)
+    fig = new_figure(6.5 * len(usable), 4.2)
     axes = fig.subplots(1, len(usable), squeeze=False)[0]
     for ax, r in zip(axes, usable):
         sg = r.spectrogram
@@ -331,7 +334,7 @@ def spectrogram_figure(runs: Sequence[RunAnalysis], path: Path) -> bool:
         ax.set_xlabel('time from recording start (s)')
         ax.set_ylabel('frequency (Hz)')
         ax.set_title(f'{r.label}: {sg.label}', fontsize=9)
-    _save(fig, path)
+    save_png(fig, path)
     return True
 
 

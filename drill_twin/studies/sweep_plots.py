@@ -1,4 +1,4 @@
-"""Figures of a parametric sweep table (matplotlib, Agg backend, PNG)."""
+"""Figures of a parametric sweep table (PNG, drawn like the report's figures)."""
 from __future__ import annotations
 
 import math
@@ -7,12 +7,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-
-def _plt():
-    import matplotlib
-    matplotlib.use('Agg')
-    import matplotlib.pyplot as plt
-    return plt
+from drill_twin.analysis.figures import new_figure, save_png
 
 
 def _groups(rows: Sequence[dict[str, Any]], keys: Sequence[str]) -> dict[tuple, list[dict]]:
@@ -33,20 +28,17 @@ def _label(group: tuple) -> str:
 def plot_sweep(rows: Sequence[dict[str, Any]], keys: Sequence[str], out_dir: Path,
                clearance: float, map_keys: Sequence[str] | None = None) -> list[Path]:
     """Write the standard sweep figures; returns the PNG paths."""
-    plt = _plt()
     out_dir.mkdir(parents=True, exist_ok=True)
     paths: list[Path] = []
     groups = _groups(rows, keys)
 
     def save(fig, name: str) -> None:
-        p = out_dir / name
-        fig.tight_layout()
-        fig.savefig(p, dpi=110)
-        plt.close(fig)
-        paths.append(p)
+        save_png(fig, out_dir / name)
+        paths.append(out_dir / name)
 
     # response vs speed (mean radius, radial spread)
-    fig, ax = plt.subplots(1, 2, figsize=(11, 4))
+    fig = new_figure(11, 4)
+    ax = fig.subplots(1, 2)
     for g, rs in groups.items():
         s = [r['speed_rpm'] for r in rs]
         ax[0].plot(s, [1e3 * r['mean_radius_m'] for r in rs], 'o-', label=_label(g))
@@ -58,7 +50,8 @@ def plot_sweep(rows: Sequence[dict[str, Any]], keys: Sequence[str], out_dir: Pat
     save(fig, 'response_vs_speed.png')
 
     # mud-force RMS vs speed
-    fig, ax = plt.subplots(figsize=(6, 4))
+    fig = new_figure(6, 4)
+    ax = fig.subplots()
     for g, rs in groups.items():
         ax.plot([r['speed_rpm'] for r in rs], [r['mud_force_rms_n'] for r in rs], 'o-',
                 label=_label(g))
@@ -67,7 +60,8 @@ def plot_sweep(rows: Sequence[dict[str, Any]], keys: Sequence[str], out_dir: Pat
     save(fig, 'mud_force_vs_speed.png')
 
     # whirl frequency vs speed, with the 1x line and the rolling line R*Omega/delta
-    fig, ax = plt.subplots(figsize=(6, 4))
+    fig = new_figure(6, 4)
+    ax = fig.subplots()
     for g, rs in groups.items():
         ax.plot([r['speed_rpm'] for r in rs], [r['whirl_frequency_hz'] for r in rs], 'o',
                 label=_label(g))
@@ -91,7 +85,8 @@ def plot_sweep(rows: Sequence[dict[str, Any]], keys: Sequence[str], out_dir: Pat
             grid[i, j] = r['contact_fraction'] if grid[i, j] != grid[i, j] else \
                 max(grid[i, j], r['contact_fraction'])
             unstable[i, j] |= not bool(r['linear_stable'])
-        fig, ax = plt.subplots(figsize=(7, 4))
+        fig = new_figure(7, 4)
+        ax = fig.subplots()
         im = ax.imshow(grid, origin='lower', aspect='auto', vmin=0, vmax=1, cmap='viridis')
         jj, ii = np.nonzero(unstable.T)
         ax.plot(jj, ii, 'rx', label='linearly unstable (mud whirl)')
