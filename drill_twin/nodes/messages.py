@@ -19,7 +19,7 @@ from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 from drill_twin.contract import CONTRACT
 from drill_twin.contract.messages import field_slots, template
 from drill_twin.contract.samples import pack_samples, parse_samples as parse_block, read_columns
-from drill_twin.contract.stamps import set_stamp, split_ns_array
+from drill_twin.contract.stamps import split_ns_array
 from drill_twin.model.rotor import Outputs
 
 
@@ -100,12 +100,7 @@ class TopicWriter:
 
     def publish_one(self, t_ns: int, row: Sequence[float]) -> None:
         """Publish one message stamped ``t_ns`` with the column values ``row``."""
-        set_stamp(self.msg.header.stamp, t_ns)
-        for obj, attr, i in self._scalars:
-            setattr(obj, attr, row[i])
-        for attr, sel in self._arrays:
-            setattr(self.msg, attr, list(row[sel]))
-        self.publisher.publish(self.msg)
+        self.publish(np.array([t_ns], dtype=np.int64), [row])
 
 
 def _block(msg: Float64MultiArray) -> tuple[list, int, np.ndarray]:
