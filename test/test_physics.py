@@ -113,7 +113,7 @@ def test_linear_unbalance_response(mud, rpm):
 
 #: initial offset of the threshold runs, m: any amplitude would do (the model is exactly
 #: linear without unbalance and contact); small, so a growing run stays off the stator
-X0_THRESHOLD = 1e-6
+X0_THRESHOLD = 1e-8
 
 
 @pytest.mark.parametrize('c_l', [0.1, 0.3])           # shipped, and the forced-response case
@@ -127,9 +127,9 @@ def test_whirl_threshold_in_the_time_domain(c_l, side):
     sigma = growth_rate(cfg, omega)
     assert (sigma < 0) == (side < 1)
     # no unbalance: the spin stays exactly at omega, so the lateral motion is the linear
-    # system of stability.py; a growing run ends before it can reach 10 % of the clearance
-    # (the start excites the growing mode up to ~4 X0)
-    duration = 240.0 if sigma < 0 else min(240.0, math.log(0.1 * cfg.clearance
+    # system of stability.py; a growing run ends while the radius is below 10 % of the
+    # clearance (the start excites the growing mode to ~6 X0: 6 % at the end)
+    duration = 240.0 if sigma < 0 else min(240.0, math.log(0.01 * cfg.clearance
                                                            / X0_THRESHOLD) / sigma)
     fs = 50.0
     m = Model(cfg, sample_rate=fs, omega0=omega)
@@ -139,7 +139,8 @@ def test_whirl_threshold_in_the_time_domain(c_l, side):
     t = out.t_ns * 1e-9
     late = t >= duration / 2                          # the other mode has died out by then
     rate = np.polyfit(t[late], np.log(np.hypot(out.x, out.y)[late]), 1)[0]
-    # measured: agreement to 2e-5 (c_l = 0.1, where the two modes are close) and 1e-11
+    # measured: agreement to 2e-5 (c_l = 0.1 below, where the two modes are close), 3e-7
+    # and 1e-11
     assert rate == pytest.approx(sigma, rel=1e-3)
 
 
