@@ -1,4 +1,5 @@
-"""Physics of the Jeffcott model against analytic results and its NumPy reference."""
+"""Physics of the Jeffcott model against analytic results, its NumPy reference and the
+linear stability analysis (stability.py, and the sweep column built on it)."""
 import math
 
 import numpy as np
