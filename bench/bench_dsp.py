@@ -8,7 +8,7 @@ Figures: ``bench/README.md``.
 import numpy as np
 
 from common import arg_parser, median_time
-from drill_twin.signals import dsp, orbit
+from drill_twin.signals import dsp, orbit, spectra
 
 FS = 1000.0
 N_CH = 3
@@ -61,8 +61,8 @@ def main(argv=None):
     print(f'\noffline, {duration:g} s at {FS:g} Hz; median of {args.repeats}')
     print(f'{"analysis":<28}{"ms":>12}{"x real time":>14}')
     offline = [
-        ('psd (1 channel)', lambda: dsp.psd(sig, FS)),
-        (f'psd ({N_CH} channels)', lambda: dsp.psd(np.c_[sig, sig, sig], FS)),
+        ('psd (1 channel)', lambda: spectra.psd(sig, FS)),
+        (f'psd ({N_CH} channels)', lambda: spectra.psd(np.c_[sig, sig, sig], FS)),
         ('integrate_acceleration', lambda: dsp.integrate_acceleration(acc, FS)),
         ('zero_phase_lowpass', lambda: dsp.zero_phase_lowpass(sig, FS)),
         ('orbit_metrics', lambda: orbit.orbit_metrics(xo, yo, fs=FS)),
