@@ -7,8 +7,8 @@ import pytest
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from drill_twin.contract import CONTRACT, JOINT_COLUMNS, SAMPLES_TOPIC, TOPICS, msgdefs
-from drill_twin.contract.messages import (encoder, field_path, field_value, message_dict,
-                                          model_block, model_columns)
+from drill_twin.contract.messages import (encoder, field_path, message_dict, model_block,
+                                          model_columns)
 from drill_twin.contract.qos import QosOffer, offers_from_yaml, offers_to_yaml
 from drill_twin.contract.samples import (SAMPLE_COLUMNS, pack_samples, parse_samples,
                                          read_columns)
@@ -24,6 +24,15 @@ def _field_type(type_name: str, path: tuple[str, ...]) -> msgdefs.FieldDef:
     fields = {f.name: f for f in msgdefs.message_fields(type_name)}
     field = fields[path[0]]
     return field if len(path) == 1 else _field_type(field.type, path[1:])
+
+
+def _field_value(msg, field: str) -> float:
+    """A column's value in a decoded message (JointState fields by joint name)."""
+    path, joint = field_path(field)
+    value = msg
+    for key in path:
+        value = getattr(value, key)
+    return float(value if joint is None else value[list(msg.name).index(joint)])
 
 
 @pytest.mark.parametrize('topic', sorted(CONTRACT))
@@ -64,7 +73,7 @@ def test_every_topic_written_and_read_back_by_its_column_map(tmp_path):
     assert set(got) == set(CONTRACT)
     for topic, values in sent.items():
         spec = CONTRACT[topic]
-        assert {n: field_value(got[topic], spec.column(n).field) for n in values} == values
+        assert {n: _field_value(got[topic], spec.column(n).field) for n in values} == values
         if spec.frame is not None:
             h = got[topic].header
             assert (h.stamp.sec, h.stamp.nanosec, h.frame_id) == (1, 123, spec.frame)

@@ -1,4 +1,4 @@
-"""Offline encoding of contract messages (rows of column values -> message dicts) and back.
+"""Offline encoding of contract messages: rows of column values -> message dicts.
 
 The dicts use the ROS 2 field names of the standard types, as the MCAP writer
 (:class:`~drill_twin.recording.writer.McapRecorder`) CDR-encodes them; fields left out take
@@ -8,7 +8,6 @@ covariance convention); the live nodes fill rclpy messages from the same templat
 """
 from __future__ import annotations
 
-import math
 from typing import Any, Callable, Iterable, Mapping, Optional, Sequence
 
 import numpy as np
@@ -139,23 +138,3 @@ def message_dict(topic: str, t_ns: int, values: Mapping[str, float],
                  frame: Optional[str] = None, **fields: Any) -> dict:
     """One ``topic`` message from ``{column: value}`` (for a stream, use :func:`encoder`)."""
     return encoder(topic, tuple(values), frame, **fields)(t_ns, tuple(values.values()))
-
-
-def field_value(msg: Any, field: str) -> float:
-    """The value of a column's ``field`` in a decoded message (object or nested dict).
-
-    A JointState field is looked up by joint name; NaN if the joint or its value is
-    missing. One value at a time: bulk readers (``recording.dataset``) use the column map
-    with their own fast paths.
-    """
-    def get(obj: Any, key: str) -> Any:
-        return obj[key] if isinstance(obj, Mapping) else getattr(obj, key)
-    path, joint = field_path(field)
-    value = msg
-    for key in path:
-        value = get(value, key)
-    if joint is None:
-        return float(value)
-    names = list(get(msg, 'name'))
-    i = names.index(joint) if joint in names else len(value)
-    return float(value[i]) if i < len(value) else math.nan
