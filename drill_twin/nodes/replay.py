@@ -48,14 +48,9 @@ from drill_twin.config import param_metadata
 from drill_twin.errors import DrillTwinError
 from drill_twin.recording.replay import ReplayOptions, Replayer, parse_remap
 from drill_twin.contract.stamps import set_stamp
+from drill_twin.nodes.messages import message_class
 from drill_twin.nodes.qos import qos_from_offer, reliable
 from drill_twin.nodes.parameters import NodeParameters
-
-
-def _message_class(type_name: str):
-    pkg, _, name = type_name.split('/')
-    module = __import__(f'{pkg}.msg', fromlist=[name])
-    return getattr(module, name)
 
 
 #: the replay node's parameters (all read-only: they take effect at start-up)
@@ -104,7 +99,7 @@ class ReplayNode(Node):
         self._pubs = {}
         for topic, (type_name, qos_text) in self.replayer.channels.items():
             try:
-                cls = _message_class(type_name)
+                cls = message_class(type_name)
             except (ImportError, AttributeError, ValueError):
                 self.get_logger().warning(f'{topic}: type {type_name} is not installed; '
                                           'not replayed')
