@@ -126,7 +126,7 @@ CONTRACT: dict[str, Topic] = {t.name: t for t in (
           _wrench(fx='contact_fx', fy='contact_fy', tz='contact_torque')),
 )}
 
-#: the rig's internal sample bus (not recorded by default; layout: ``contract.samples``)
+#: the rig's internal sample bus (layout: ``contract.samples``; not one of the TOPICS readers load)
 SAMPLES_TOPIC = Topic('/rig/samples', 'std_msgs/msg/Float64MultiArray',
                       'one block of model outputs per rig tick', None, ())
 
