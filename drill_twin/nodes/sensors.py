@@ -22,7 +22,7 @@ from drill_twin.nodes.runtime import run_nodes
 
 
 class _DaqNode(Node):
-    """Subscribe /rig/samples, run a core sensor model, publish one message per sample."""
+    """Subscribe /rig/samples, run a sensor model, publish one message per sample."""
 
     def __init__(self, name: str, **kwargs: Any):
         super().__init__(name, **kwargs)
@@ -70,7 +70,7 @@ class _DaqNode(Node):
 
 
 class AccelerometerNode(_DaqNode):
-    """Two-axis chuck accelerometer (core :class:`~drill_twin.model.sensors.Accelerometer`).
+    """Two-axis chuck accelerometer (:class:`~drill_twin.model.sensors.Accelerometer`).
 
     Subscribes
     ----------
@@ -106,7 +106,7 @@ class AccelerometerNode(_DaqNode):
 
 
 class StrainGaugeNode(_DaqNode):
-    """Shaft torque strain gauge (core :class:`~drill_twin.model.sensors.StrainGauge`).
+    """Shaft torque strain gauge (:class:`~drill_twin.model.sensors.StrainGauge`).
 
     Subscribes
     ----------

@@ -11,7 +11,7 @@ Safety behaviour, in one place:
   out-of-range parameter updates are refused naming the key, and so is switching
   ``use_sim_time`` while running (:mod:`drill_twin.nodes.parameters`);
 * speed and acceleration limits hold whatever it is sent: the setpoint is rate limited,
-  the first-order motor cannot accelerate faster than its reference (core/drive.py);
+  the first-order motor cannot accelerate faster than its reference (model/drive.py);
 * command watchdog, *on by default* (3 s): the drive ramps to zero when no command has
   been accepted for ``watchdog_timeout`` s. A drive that keeps turning after the process
   commanding it died is the hazard; the price is that commanders re-send their setpoint
