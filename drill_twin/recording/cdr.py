@@ -1,12 +1,11 @@
 """CDR payloads: the message encoder, the header-stamp peek and fixed-layout reading.
 
-The fixed-layout reader takes the byte layout of a topic from its first message and reads
-every later message with the same layout by slicing (no decoding); see :func:`layout`.
-CDR offsets count from the end of the 4-byte encapsulation header; primitives are aligned
-to their size; strings and sequences are a uint32 count, then the elements.
+:func:`layout` takes a topic's byte layout from its first message, so later messages with
+the same layout are read by slicing, without decoding.
 """
 from __future__ import annotations
 
+from dataclasses import dataclass, field
 import functools
 import struct
 from typing import Any, Callable, Optional
@@ -52,40 +51,31 @@ def header_stamp_ns(data: bytes) -> Optional[int]:
     return join_ns(sec, nsec)
 
 
+@dataclass(slots=True)
 class Layout:
     """Byte layout of one CDR message, taken from the first message of a topic.
 
-    A later message has the same layout if it has the same ``length`` and the same bytes
-    as ``ref`` in ``check`` (frame id, joint names); its ``keep`` ranges, appended, make
-    one row. ``fields`` maps a field (``'linear_acceleration.x'``, ``'position[1]'``) to
-    the offset of its little-endian float64 in the row; a stamped row starts with the
-    stamp's two 32-bit words. ``counts`` are (row offset, bytes) of sequence lengths a
-    row must repeat; ``names`` the joint names of a JointState.
+    A later message has this layout if it has ``length`` bytes and ``ref`` in ``check``
+    (frame id, joint names); its ``keep`` ranges, appended, make one row. ``fields`` maps a
+    field (``'linear_acceleration.x'``, ``'position[1]'``) to the row offset of its
+    little-endian float64; a stamped row starts with the stamp's two 32-bit words.
+    ``counts``: (row offset, bytes) of sequence lengths every row must repeat.
     """
 
-    __slots__ = ('length', 'check', 'ref', 'keep', 'fields', 'stamped', 'frame_id',
-                 'counts', 'names')
-
-    def __init__(self) -> None:
-        self.length = 0
-        self.check = (0, 0)
-        self.ref = b''
-        self.keep: list[tuple[int, int]] = []
-        self.fields: dict[str, int] = {}
-        self.stamped = False
-        self.frame_id = ''
-        self.counts: list[tuple[int, bytes]] = []
-        self.names: list[str] = []
+    length: int = 0
+    check: tuple[int, int] = (0, 0)
+    ref: bytes = b''
+    keep: list[tuple[int, int]] = field(default_factory=list)
+    fields: dict[str, int] = field(default_factory=dict)
+    stamped: bool = False
+    frame_id: str = ''
+    counts: list[tuple[int, bytes]] = field(default_factory=list)
+    names: list[str] = field(default_factory=list)   # the joint names of a JointState
 
     @property
     def width(self) -> int:
         """Bytes per row."""
         return sum(b - a for a, b in self.keep)
-
-    def matches(self, data: bytes) -> bool:
-        """True if ``data`` has this layout."""
-        lo, hi = self.check
-        return len(data) == self.length and data[lo:hi] == self.ref
 
 
 def _u32(data: bytes, pos: int) -> int:

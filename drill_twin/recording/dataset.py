@@ -281,10 +281,9 @@ def _order(t: NDArray[np.int64], cols: dict[str, FloatArray]
     return t, cols, reordered, n_dup
 
 
-def _warn_list(sink: Optional[list[str]], message: str) -> None:
+def _warn_list(sink: list[str], message: str) -> None:
     warnings.warn(DatasetWarning(message), stacklevel=3)
-    if sink is not None:
-        sink.append(message)
+    sink.append(message)
 
 
 def load_recording(path: PathLike, start_s: Optional[float] = None,

@@ -1,12 +1,9 @@
-"""Messages -> columns: the loader's two readers, from CDR bytes or decoded messages.
+"""Messages -> columns for the loader: sliced from CDR bytes, or from decoded messages.
 
-Columns are named by the contract's column maps (:data:`drill_twin.contract.CONTRACT`;
-other topics of a contract type get that type's columns). The raw reader slices them out
-of the CDR bytes with a :class:`~drill_twin.recording.cdr.Layout` (a topic whose layout
-changes, or that is not little-endian plain CDR, falls back to the decoder); the decoded
-reader takes them from ``mcap_ros2`` message objects. JointState columns are found by
-joint name; a joint ``j`` outside the contract gives ``j.position``, ``j.velocity`` and
-``j.effort``; an empty field is NaN.
+Columns are named by the contract's column maps (other topics of a contract type get its
+columns); a topic the raw reader cannot slice is decoded. JointState columns are found
+by joint name (a joint ``j`` outside the contract gives ``j.position`` ...); an empty
+field is NaN.
 """
 from __future__ import annotations
 
@@ -161,7 +158,8 @@ class RawCollector:
 
     def add(self, data: bytes, log_ns: int) -> None:
         lay = self.layout
-        if not lay.matches(data):
+        lo, hi = lay.check
+        if len(data) != lay.length or data[lo:hi] != lay.ref:
             self.ok = False          # layout changed: this topic goes through the decoder
             self.buf, self.logs = bytearray(), array('q')
             return

@@ -1,10 +1,8 @@
 """Reading recordings: through mcap's index when the file is sound, else by a linear scan.
 
-mcap's ``SeekingReader`` reads finished files. A file without a usable summary (killed,
-truncated, or with a damaged footer or summary) is scanned here record by record: what is
-readable is returned, damaged records are skipped, and a :class:`RecordingWarning` says
-so (mcap's ``StreamReader`` stops at the first bad record). The scan stops at the Data
-End record, so the summary section is never taken for data.
+A file without a usable summary (killed, truncated, damaged footer or summary) is scanned
+record by record up to its Data End record: damaged records are skipped and a
+``RecordingWarning`` says what was read (mcap's ``StreamReader`` stops at the first one).
 """
 from __future__ import annotations
 

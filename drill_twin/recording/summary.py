@@ -21,6 +21,16 @@ def _rate(count: int, first: Optional[int], last: Optional[int]) -> Optional[flo
     return (count - 1) / ((last - first) * 1e-9)
 
 
+def _count(stats: dict[int, list], channel_id: int, times) -> None:
+    """Add log times to a channel's [count, first, last]."""
+    entry = stats.setdefault(channel_id, [0, None, None])
+    entry[0] += len(times)
+    if len(times):
+        lo, hi = min(times), max(times)
+        entry[1] = lo if entry[1] is None else min(entry[1], lo)
+        entry[2] = hi if entry[2] is None else max(entry[2], hi)
+
+
 def summary(path: PathLike) -> dict:
     """Describe a recording without decoding its messages.
 
@@ -51,13 +61,7 @@ def summary(path: PathLike) -> dict:
                     for channel_id, offset in index.message_index_offsets.items():
                         src.file.seek(offset + 9)
                         index_record = MessageIndex.read(ReadDataStream(src.file))
-                        times = [t for t, _ in index_record.records]
-                        entry = stats.setdefault(channel_id, [0, None, None])
-                        entry[0] += len(times)
-                        if times:
-                            lo, hi = min(times), max(times)
-                            entry[1] = lo if entry[1] is None else min(entry[1], lo)
-                            entry[2] = hi if entry[2] is None else max(entry[2], hi)
+                        _count(stats, channel_id, [t for t, _ in index_record.records])
             except Exception as exc:
                 raise RecordingError(f'{src.path}: damaged message index ({exc}); recover() '
                                      'rewrites the file') from exc
@@ -70,11 +74,7 @@ def summary(path: PathLike) -> dict:
                 elif isinstance(record, Channel):
                     channels[record.id] = record
                 elif isinstance(record, Message) and record.channel_id in channels:
-                    entry = stats.setdefault(record.channel_id, [0, None, None])
-                    entry[0] += 1
-                    t = record.log_time
-                    entry[1] = t if entry[1] is None else min(entry[1], t)
-                    entry[2] = t if entry[2] is None else max(entry[2], t)
+                    _count(stats, record.channel_id, (record.log_time,))
             src.file.seek(src.data_start)
             chunk_count, compression = _count_chunks(src)
         topics = {}

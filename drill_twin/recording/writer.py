@@ -1,14 +1,13 @@
-"""The MCAP writer: :class:`McapRecorder`, crash-tolerant, as rosbag2 (Jazzy) writes files.
+"""The MCAP writer, :class:`McapRecorder`: files as rosbag2 (Jazzy) writes them, crash-safe.
 
-Header profile ``ros2``; ``ros2msg`` schemas with the complete dependency text; ``cdr``
-channels with ``offered_qos_profiles`` and ``topic_type_hash`` metadata; zstd chunks with
-message indexes and a summary; a ``rosbag2`` metadata record (bag metadata version 9),
-written at open (it survives a crash) and again at finish. The open chunk is flushed to
-the OS once it is ``flush_interval_s`` old, which bounds what a crash loses (docs/design.md).
+Profile ``ros2``, complete ``ros2msg`` schemas, ``cdr`` channels with QoS and type-hash
+metadata, indexed zstd chunks and a ``rosbag2`` metadata record (written at open and at
+finish); a chunk is flushed once ``flush_interval_s`` old (docs/design.md, recording format).
 """
 from __future__ import annotations
 
 from collections.abc import Mapping
+from dataclasses import dataclass
 import operator
 import os
 import threading
@@ -85,18 +84,15 @@ def _check_fields(msg: Any, type_name: str, where: str) -> None:
             _check_fields(value, field.type, f'{where}.{key}')
 
 
+@dataclass(slots=True)
 class _Topic:
-    __slots__ = ('channel_id', 'type_name', 'encoder', 'count', 'qos', 'type_hash',
-                 'checked_keys')
-
-    def __init__(self, channel_id: int, type_name: str, qos: str, type_hash: str) -> None:
-        self.channel_id = channel_id
-        self.type_name = type_name
-        self.encoder = None
-        self.count = 0
-        self.qos = qos
-        self.type_hash = type_hash
-        self.checked_keys = None
+    channel_id: int
+    type_name: str
+    qos: str
+    type_hash: str
+    encoder: Any = None
+    count: int = 0
+    checked_keys: Optional[frozenset] = None
 
 
 class McapRecorder:
