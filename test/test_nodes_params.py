@@ -13,6 +13,8 @@ from rclpy.parameter import Parameter  # noqa: E402
 from drill_twin.config import parameter_specs  # noqa: E402
 from drill_twin.errors import ConfigError  # noqa: E402
 from drill_twin.model.physics import P_MUD, P_PRESCRIBED  # noqa: E402
+from drill_twin.nodes.recorder import RecorderNode  # noqa: E402
+from drill_twin.nodes.replay import ReplayNode  # noqa: E402
 from drill_twin.nodes.rig import RigNode  # noqa: E402
 from drill_twin.nodes.sensors import AccelerometerNode  # noqa: E402
 from drill_twin.nodes.servo_drive import ServoDriveNode  # noqa: E402
@@ -122,3 +124,30 @@ def test_string_choice_and_nan_are_refused_at_run_time(lab):
     assert not r.successful and 'sensors.accel_noise' in r.reason and 'nan' in r.reason
     (r,) = acc.set_parameters([Parameter('sensors.accel_frame', value='chuck')])
     assert r.successful and acc.sensor.frame == 'chuck'
+
+
+def test_refusals_come_from_rclpy_callbacks_not_a_patched_node(lab):
+    rig = lab.add(RigNode)
+    assert not {'set_parameters', 'set_parameters_atomically'} & set(vars(rig))
+    (r,) = set_remote(lab, 'rig', ParameterMsg(name='rotor.mass', value=ParameterValue(
+        type=ParameterType.PARAMETER_INTEGER, integer_value=2)))
+    assert not r.successful and 'rotor.mass = 2' in r.reason and 'decimal point' in r.reason
+    (r,) = set_remote(lab, 'rig', double('rotor.masss', 2.0))
+    assert not r.successful and 'rotor.masss' in r.reason
+
+
+def test_recorder_and_replay_parameters_are_declared_from_metadata(lab, tmp_path):
+    out = str(tmp_path / 'x.mcap')
+    with pytest.raises(ConfigError, match=r'queue_depth = 0 .*\[1, 1e\+06\]'):
+        lab.add(RecorderNode, params={'output': out, 'queue_depth': 0})
+    with pytest.raises(ConfigError, match=r'rate = 2000\.0 .*\(0, 1000\]'):
+        lab.add(ReplayNode, params={'file': out, 'rate': 2000.0})
+    with pytest.raises(ConfigError, match=r"timing = 'wall'"):
+        lab.add(ReplayNode, params={'file': out, 'timing': 'wall'})
+    rec = lab.add(RecorderNode, params={'output': out, 'flush_interval': 2})
+    assert rec.params['flush_interval'] == 2.0
+    (d,) = rec.describe_parameters(['flush_interval'])
+    assert d.read_only and d.floating_point_range[0].from_value == 0.01
+    assert '[s]' in d.description
+    (r,) = rec.set_parameters([Parameter('compression', value='lz4')])
+    assert not r.successful and 'compression' in r.reason
