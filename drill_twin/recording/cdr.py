@@ -1,14 +1,14 @@
 """CDR payloads: the message encoder, the header-stamp peek and fixed-layout reading.
 
-:func:`layout` takes a topic's byte layout from its first message, so later messages with
-the same layout are read by slicing, without decoding.
+:func:`layout` walks a topic's first message along its definition (:mod:`msgdefs`), so
+later messages with the same layout are read by slicing, without decoding.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass, field
 import functools
 import struct
-from typing import Any, Callable, Optional
+from typing import Any, Callable, Iterable, Optional
 
 # mcap_ros2 has no public CDR encoder outside its own Writer, whose chunking and channel
 # metadata cannot be set as rosbag2 files need; its Writer encodes with this function, so
@@ -19,8 +19,7 @@ from drill_twin.contract import msgdefs
 from drill_twin.contract.stamps import join_ns
 from drill_twin.errors import RecordingError
 
-__all__ = ['JOINT_FIELDS', 'LAYOUT_TYPES', 'Layout', 'encoder', 'has_header', 'header_stamp_ns',
-           'layout']
+__all__ = ['Layout', 'encoder', 'has_header', 'header_stamp_ns', 'layout']
 
 
 def encoder(type_name: str) -> Callable[[Any], bytes]:
@@ -78,99 +77,94 @@ class Layout:
         return sum(b - a for a, b in self.keep)
 
 
-def _u32(data: bytes, pos: int) -> int:
-    return int.from_bytes(data[pos:pos + 4], 'little')
+_SIZES = {'bool': 1, 'byte': 1, 'char': 1, 'int8': 1, 'uint8': 1, 'int16': 2, 'uint16': 2,
+          'int32': 4, 'uint32': 4, 'float32': 4, 'int64': 8, 'uint64': 8, 'float64': 8}
 
 
-def _align(rel: int, n: int) -> int:
-    return rel + (-rel % n)
+class _Unreadable(Exception):
+    """The bytes do not parse as the type."""
 
 
-_VECTOR = ('x', 'y', 'z')
-#: Types :func:`layout` reads.
-LAYOUT_TYPES = ('std_msgs/msg/Float64', 'sensor_msgs/msg/Imu',
-                'geometry_msgs/msg/WrenchStamped', 'sensor_msgs/msg/JointState')
-JOINT_FIELDS = ('position', 'velocity', 'effort')
+class _Walk:
+    """Body offsets of one message's fields, from its definition (:mod:`msgdefs`)."""
+
+    def __init__(self, data: bytes, wanted: frozenset) -> None:
+        self.data, self.body, self.rel, self.wanted = data, len(data) - 4, 0, wanted
+        self.leaves: dict[str, int] = {}            # wanted float64 field -> body offset
+        self.strings: dict[str, str] = {}
+        self.varying: list[tuple[int, int]] = []    # (start, end) of counts and strings
+
+    def advance(self, n: int, align: int) -> int:
+        """Offset of the next ``n`` bytes aligned to ``align``; moves past them."""
+        at = self.rel + (-self.rel % align)
+        self.rel = at + n
+        if self.rel > self.body:
+            raise _Unreadable
+        return at
+
+    def count(self) -> int:
+        at = self.advance(4, 4)
+        self.varying.append((at, at + 4))
+        return int.from_bytes(self.data[4 + at:8 + at], 'little')
+
+    def struct(self, type_name: str, prefix: str) -> None:
+        for f in msgdefs.message_fields(type_name):
+            path = prefix + f.name
+            if not f.is_array:
+                self.one(f.type, path, path)
+                continue
+            for i in range(self.count() if f.array_size is None else f.array_size):
+                self.one(f.type, f'{path}[{i}]', path)
+
+    def one(self, type_name: str, path: str, key: str) -> None:
+        if type_name == 'string':
+            n = self.count()
+            start = self.advance(n, 1)
+            if n < 1:
+                raise _Unreadable
+            self.varying[-1] = (self.varying[-1][0], start + n)
+            self.strings[path] = self.data[4 + start:3 + start + n].decode('utf-8', 'replace')
+        elif '/' in type_name:
+            self.struct(type_name, path + '.')
+        elif type_name in _SIZES:
+            at = self.advance(_SIZES[type_name], min(_SIZES[type_name], 8))
+            if type_name == 'float64' and key in self.wanted:
+                self.leaves[path] = at
+        else:
+            raise _Unreadable                       # wstring
 
 
-def layout(type_name: str, data: bytes) -> Optional[Layout]:
-    """Layout of a little-endian plain-CDR message of :data:`LAYOUT_TYPES`, or None.
+def layout(type_name: str, data: bytes, wanted: Iterable[str]) -> Optional[Layout]:
+    """Layout of a little-endian plain-CDR message of an embedded type, or None.
 
-    The parse must consume the message up to at most 3 bytes of end padding, else None
-    (the message is then to be decoded).
+    ``wanted`` are the float64 fields to keep in the rows (``'linear_acceleration.x'``;
+    an array by its name, ``'position'``, for all its elements). None if the bytes do not
+    parse as the type with at most 3 bytes of end padding (then decode the message).
     """
-    if len(data) < 12 or data[0] != 0 or data[1] != 1:       # CDR_LE only
+    if len(data) < 4 or data[0] != 0 or data[1] != 1:        # CDR_LE only
         return None
-    lay = Layout()
-    lay.length = len(data)
-    body = len(data) - 4
-
-    def end_ok(rel: int) -> bool:
-        return 0 <= body - rel <= 3
-
-    if type_name == 'std_msgs/msg/Float64':
-        if not end_ok(8):
-            return None
-        lay.keep = [(4, 12)]
-        lay.fields = {'data': 0}
-        return lay
-    if type_name not in LAYOUT_TYPES:
+    walk = _Walk(data, frozenset(wanted))
+    try:
+        walk.struct(msgdefs.normalize_type_name(type_name), '')
+    except (_Unreadable, RecordingError):
         return None
-    n_frame = _u32(data, 12)
-    rel = 12 + n_frame                     # after header.frame_id
-    if n_frame < 1 or rel > body:
+    if not 0 <= walk.body - walk.rel <= 3:
         return None
-    lay.stamped = True
-    lay.frame_id = data[16:16 + n_frame - 1].decode('utf-8', 'replace')
-    if type_name == 'sensor_msgs/msg/Imu':
-        p = _align(rel, 8)
-        if not end_ok(p + 296):
-            return None
-        lay.check = (12, 4 + rel)
-        lay.keep = [(4, 12), (4 + p + 200, 4 + p + 224)]
-        lay.fields = {f'linear_acceleration.{a}': 8 + 8 * i for i, a in enumerate(_VECTOR)}
-    elif type_name == 'geometry_msgs/msg/WrenchStamped':
-        p = _align(rel, 8)
-        if not end_ok(p + 48):
-            return None
-        lay.check = (12, 4 + rel)
-        lay.keep = [(4, 12), (4 + p, 4 + p + 48)]
-        lay.fields = {f'wrench.{part}.{a}': 8 + 24 * j + 8 * i
-                      for j, part in enumerate(('force', 'torque'))
-                      for i, a in enumerate(_VECTOR)}
-    elif not _joint_layout(lay, data, rel, body, end_ok):
-        return None
+    lay = Layout(length=len(data), stamped=has_header(type_name),
+                 frame_id=walk.strings.get('header.frame_id', ''),
+                 names=[v for k, v in walk.strings.items() if k.startswith('name[')])
+    first = min(walk.leaves.values(), default=walk.body)
+    fixed = [v for v in walk.varying if v[0] < first]   # compared byte for byte
+    if fixed:
+        lay.check = (4 + fixed[0][0], 4 + fixed[-1][1])
+    later = [v for v in walk.varying if v[0] >= first]  # sequence lengths inside the rows
+    spans = [(at, at + 8) for at in walk.leaves.values()] + later
+    lay.keep = [(4, 12)] if lay.stamped else []
+    if spans:
+        lo, hi = min(a for a, _ in spans), max(b for _, b in spans)
+        lay.keep.append((4 + lo, 4 + hi))
+        head = 8 if lay.stamped else 0
+        lay.fields = {k: head + at - lo for k, at in walk.leaves.items()}
+        lay.counts = [(head + a - lo, data[4 + a:4 + b]) for a, b in later]
     lay.ref = data[lay.check[0]:lay.check[1]]
     return lay
-
-
-def _joint_layout(lay: Layout, data: bytes, rel: int, body: int, end_ok) -> bool:
-    """Fill ``lay`` for a JointState whose frame id ends at ``rel``; False if malformed."""
-    rel = _align(rel, 4)
-    n_names = _u32(data, 4 + rel)
-    rel += 4
-    for _ in range(n_names):
-        rel = _align(rel, 4)
-        if rel + 4 > body:
-            return False
-        n = _u32(data, 4 + rel)
-        lay.names.append(data[4 + rel + 4:4 + rel + 3 + n].decode('utf-8', 'replace'))
-        rel += 4 + n
-    lay.check = (12, 4 + _align(rel, 4))
-    start = _align(rel, 4)
-    for fname in JOINT_FIELDS:
-        rel = _align(rel, 4)
-        if rel + 4 > body:
-            return False
-        count = _u32(data, 4 + rel)
-        lay.counts.append((8 + rel - start, data[4 + rel:4 + rel + 4]))
-        rel += 4
-        if count:
-            rel = _align(rel, 8)
-        for i in range(count):
-            lay.fields[f'{fname}[{i}]'] = 8 + rel - start + 8 * i
-        rel += 8 * count
-    if not end_ok(rel):
-        return False
-    lay.keep = [(4, 12), (4 + start, 4 + rel)]
-    return True

@@ -22,12 +22,13 @@ from drill_twin.errors import AnalysisError
 from drill_twin.recording import cdr
 from drill_twin.recording.reader import iter_messages, iter_raw
 
-__all__ = ['DatasetWarning', 'DecodedCollector', 'RawCollector', 'column_fields',
+__all__ = ['DatasetWarning', 'DecodedCollector', 'JOINT_FIELDS', 'RawCollector', 'column_fields',
            'read_decoded', 'read_raw']
 
 FloatArray = NDArray[np.float64]
 
 _JOINT_STATE = 'sensor_msgs/msg/JointState'
+JOINT_FIELDS = ('position', 'velocity', 'effort')
 #: type -> {column: field} for topics outside the contract (a contract type: its columns)
 _BY_TYPE: dict[str, dict[str, str]] = {
     'std_msgs/msg/Float64': {'value': 'data'},
@@ -53,7 +54,7 @@ def column_fields(topic: str, type_name: str) -> Optional[dict[str, str]]:
 
 def _joint_column(joint: str, k: int) -> str:
     named = JOINT_COLUMNS.get(joint, ())
-    return named[k] if k < len(named) else f'{joint}.{cdr.JOINT_FIELDS[k]}'
+    return named[k] if k < len(named) else f'{joint}.{JOINT_FIELDS[k]}'
 
 
 class DecodedCollector:
@@ -92,7 +93,7 @@ class DecodedCollector:
         mapping = self._joint_maps.get(key)
         if mapping is None:
             mapping = []
-            for k, fname in enumerate(cdr.JOINT_FIELDS):
+            for k, fname in enumerate(JOINT_FIELDS):
                 for i, joint in enumerate(key):
                     col = _joint_column(joint, k)
                     if col not in self.names:
@@ -100,7 +101,7 @@ class DecodedCollector:
                     mapping.append((fname, i, self.names.index(col)))
             self._joint_maps[key] = mapping
         row = [math.nan] * len(self.names)
-        fields = {f: getattr(msg, f) for f in cdr.JOINT_FIELDS}
+        fields = {f: getattr(msg, f) for f in JOINT_FIELDS}
         for fname, i, col in mapping:
             values = fields[fname]
             if i < len(values):
@@ -128,7 +129,9 @@ class RawCollector:
     def __init__(self, topic: str, type_name: str, first: bytes) -> None:
         self.topic = topic
         self.type_name = type_name
-        self.layout = cdr.layout(type_name, first)
+        fields = column_fields(topic, type_name)
+        wanted = JOINT_FIELDS if type_name == _JOINT_STATE else (fields or {}).values()
+        self.layout = cdr.layout(type_name, first, wanted) if wanted else None
         self.ok = self.layout is not None
         self.buf = bytearray()
         self.logs = array('q')       # int64 log times, 8 bytes each (a list takes ~36)
@@ -147,7 +150,7 @@ class RawCollector:
                 return None
             return {col: lay.fields[f] for col, f in fields.items()}
         columns: dict[str, int] = {}
-        for k, fname in enumerate(cdr.JOINT_FIELDS):
+        for k, fname in enumerate(JOINT_FIELDS):
             for i, joint in enumerate(lay.names):
                 col, off = _joint_column(joint, k), lay.fields.get(f'{fname}[{i}]')
                 if off is None:
@@ -196,7 +199,7 @@ class RawCollector:
         if not lay.counts or not self.logs:
             return True
         rows = self._rows()
-        return all(bool((rows[:, off:off + 4] == np.frombuffer(ref, np.uint8)).all())
+        return all(bool((rows[:, off:off + len(ref)] == np.frombuffer(ref, np.uint8)).all())
                    for off, ref in lay.counts)
 
 
