@@ -12,11 +12,11 @@ import tempfile
 import time
 
 from mcap.writer import Writer
-from mcap_ros2._dynamic import serialize_dynamic
 
 from common import arg_parser
 from drill_twin.contract import msgdefs
 from drill_twin.contract.stamps import stamp_dict
+from drill_twin.recording import cdr
 from drill_twin.recording.writer import McapRecorder
 
 T0 = 1_700_000_000_000_000_000
@@ -82,7 +82,7 @@ def main() -> None:
         for type_name, make in (('sensor_msgs/msg/JointState', joint_state),
                                 ('sensor_msgs/msg/Imu', imu)):
             dicts = [make(i) for i in range(n)]
-            encode = serialize_dynamic(type_name, msgdefs.schema_text(type_name))[type_name]
+            encode = cdr.encoder(type_name)
             blobs = [encode(d) for d in dicts]
             rates = {'dict': [], 'raw': [], 'bare': []}
             for _ in range(RUNS):  # interleaved, so drift affects all alike
