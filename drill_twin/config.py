@@ -27,9 +27,8 @@ def param_metadata(unit: str, lo: float = -INF, hi: float = INF, *, desc: str,
                    choices: tuple | None = None, read_only: bool = False) -> dict:
     """The metadata of one parameter: unit, allowed range or choices, description, source.
 
-    Every parameter of the package (config keys, node-only parameters, analysis
-    settings) is described by this one dict, which :func:`check_value` validates
-    against and the nodes turn into a ``ParameterDescriptor``.
+    Every parameter of the package (config keys, node-only parameters, analysis settings)
+    has this dict; :func:`check_value` validates against it, nodes build descriptors from it.
     """
     return dict(unit=unit, lo=lo, hi=hi, lo_open=lo_open, hi_open=hi_open, desc=desc,
                 source=source, choices=choices, read_only=read_only)
@@ -64,27 +63,20 @@ def check_value(key: str, value: Any, md: Mapping[str, Any], default: Any) -> An
             raise ConfigError(
                 f'{key} = {value!r} is invalid: allowed values are {range_text(md)}')
         return value
+    expected = 'an integer' if isinstance(default, int) else f'a number in {unit}'
+    if isinstance(value, bool) or not isinstance(value, (int, float, str)):
+        raise ConfigError(f'{key} = {value!r} is invalid: expected {expected}')
+    try:
+        number: float = float(value)
+    except ValueError:
+        raise ConfigError(f'{key} = {value!r} is invalid: expected {expected}') from None
     if isinstance(default, int):
-        if isinstance(value, bool) or not isinstance(value, (int, float, str)):
+        if not math.isfinite(number) or number != int(number):
             raise ConfigError(f'{key} = {value!r} is invalid: expected an integer')
-        try:
-            as_float = float(value)
-        except ValueError:
-            raise ConfigError(f'{key} = {value!r} is invalid: expected an integer') from None
-        if not math.isfinite(as_float) or as_float != int(as_float):
-            raise ConfigError(f'{key} = {value!r} is invalid: expected an integer')
-        number: float = int(as_float)
-    else:
-        if isinstance(value, bool) or not isinstance(value, (int, float, str)):
-            raise ConfigError(f'{key} = {value!r} is invalid: expected a number in {unit}')
-        try:
-            number = float(value)
-        except ValueError:
-            raise ConfigError(
-                f'{key} = {value!r} is invalid: expected a number in {unit}') from None
-        if not math.isfinite(number):
-            raise ConfigError(f'{key} = {value!r} is invalid: must be finite, '
-                              f'allowed range {range_text(md)} {unit}')
+        number = int(number)
+    elif not math.isfinite(number):
+        raise ConfigError(f'{key} = {value!r} is invalid: must be finite, '
+                          f'allowed range {range_text(md)} {unit}')
     lo, hi = md['lo'], md['hi']
     bad_lo = number <= lo if md['lo_open'] else number < lo
     bad_hi = number >= hi if md['hi_open'] else number > hi
@@ -112,8 +104,8 @@ class Rotor(_Section):
     """The disk (bottom-hole assembly)."""
 
     _name = 'rotor'
-    diameter: float = param_field(0.16, 'm', 0.0, lo_open=True, desc='rotor (disk) diameter D_r',
-                         source='paper Table I')
+    diameter: float = param_field(0.16, 'm', 0.0, lo_open=True,
+                         desc='rotor (disk) diameter D_r', source='paper Table I')
     mass: float = param_field(0.9, 'kg', 0.0, lo_open=True, desc='rotor mass m_r',
                      source='paper Table I')
     inertia: float = param_field(2.88e-3, 'kg*m^2', 0.0, lo_open=True,
@@ -136,8 +128,8 @@ class Stator(_Section):
     """The rigid borehole cylinder."""
 
     _name = 'stator'
-    diameter: float = param_field(0.19, 'm', 0.0, lo_open=True, desc='stator (borehole) diameter D_s',
-                         source='paper Table I')
+    diameter: float = param_field(0.19, 'm', 0.0, lo_open=True,
+                         desc='stator (borehole) diameter D_s', source='paper Table I')
 
 
 @dataclass(frozen=True)
@@ -185,7 +177,8 @@ class Mud(_Section):
     added_mass: float = param_field(1.2, 'kg', 0.0, desc='mud added (hydrodynamic) mass m_f',
                            source='paper Table I')
     damping: float = param_field(0.1, 'N*s/m', 0.0, desc='mud damping D', source='paper Table I')
-    velocity_ratio: float = param_field(0.5, '-', 0.0, 1.0, desc='mud circumferential velocity ratio',
+    velocity_ratio: float = param_field(0.5, '-', 0.0, 1.0,
+                               desc='mud circumferential velocity ratio',
                                source='paper text ("close to a half")')
     stiffness: float = param_field(0.0, 'N/m', 0.0, desc='mud radial stiffness k_f',
                           source='gap: zero (no hydrostatic centring in a thin film)')
@@ -209,7 +202,7 @@ class Drive(_Section):
                       source='paper (50 rpm)')
     max_speed: float = param_field(31.416, 'rad/s', 0.0, 100.0, lo_open=True,
                           desc='servo speed limit (|command| is refused above it)',
-                          source='choice: 300 rpm, 3x the paper\'s highest speed')
+                          source="choice: 300 rpm, 3x the paper's highest speed")
     max_acceleration: float = param_field(10.0, 'rad/s^2', 0.0, 1000.0, lo_open=True,
                                  desc='servo ramp (acceleration) limit',
                                  source='choice: 0 to 100 rpm in about 1 s')
@@ -251,15 +244,15 @@ class Sensors(_Section):
                           choices=('stator', 'chuck'))
     accel_noise: float = param_field(0.02, 'm/s^2', 0.0, desc='accelerometer white-noise std',
                             source='choice: MEMS accelerometer, ~0.6 mg rms at 1 kHz')
-    accel_bias: float = param_field(0.0, 'm/s^2', -10.0, 10.0, desc='accelerometer bias (both axes)',
-                           source='choice')
+    accel_bias: float = param_field(0.0, 'm/s^2', -10.0, 10.0,
+                           desc='accelerometer bias (both axes)', source='choice')
     accel_resolution: float = param_field(0.0, 'm/s^2', 0.0,
                                  desc='accelerometer quantisation step (0: none)',
                                  source='choice')
     torque_noise: float = param_field(1.0e-4, 'N*m', 0.0, desc='strain-gauge torque noise std',
                              source='choice')
-    torque_resolution: float = param_field(0.0, 'N*m', 0.0, desc='torque quantisation step (0: none)',
-                                  source='choice')
+    torque_resolution: float = param_field(0.0, 'N*m', 0.0,
+                                  desc='torque quantisation step (0: none)', source='choice')
 
 
 SECTIONS: tuple[type, ...] = (Rotor, Unbalance, Stator, Shaft, Contact, Mud, Drive, Initial,
@@ -297,13 +290,11 @@ class Config:
                 f'[-{self.drive.max_speed:g}, {self.drive.max_speed:g}] rad/s '
                 f'(|drive.speed| <= drive.max_speed)')
 
-    # -- derived quantities -------------------------------------------------------------
     @property
     def clearance(self) -> float:
         """Radial clearance delta = (D_s - D_r)/2, in m."""
         return (self.stator.diameter - self.rotor.diameter) / 2
 
-    # -- conversions --------------------------------------------------------------------
     def to_dict(self) -> dict[str, Any]:
         """Flat ``{'section.key': value}`` mapping of every parameter."""
         return {key: value for key, value, _ in self.items()}
@@ -372,12 +363,10 @@ def read_config_file(path: str | Path) -> dict[str, Any]:
         raise ConfigError(f'config file {str(path)!r} must hold a mapping of parameters')
     ros_params = [v['ros__parameters'] for v in tree.values()
                   if isinstance(v, Mapping) and 'ros__parameters' in v]
-    if ros_params:
-        merged: dict[str, Any] = {}
-        for block in ros_params:
-            merged.update(flatten(block))
-        return merged
-    return flatten(tree)
+    merged: dict[str, Any] = {}
+    for block in ros_params or [tree]:
+        merged.update(flatten(block))
+    return merged
 
 
 def parse_set(items: list[str] | None) -> dict[str, Any]:
@@ -429,8 +418,3 @@ def defaults_yaml() -> str:
         lines.append(f'  {name}: {shown}'.ljust(36)
                      + f'# {md["desc"]} [{md["unit"]}] {range_text(md)} -- {md["source"]}')
     return '\n'.join(lines) + '\n'
-
-
-__all__ = ['Config', 'ConfigError', 'SECTIONS', 'load_config', 'parse_set', 'parameter_specs',
-           'read_config_file', 'defaults_yaml', 'flatten', 'range_text', 'check_value',
-           'param_field', 'param_metadata']

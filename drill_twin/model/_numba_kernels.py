@@ -1,11 +1,8 @@
 """Compiled kernels of the Jeffcott model (private; use :mod:`drill_twin.model.rotor`).
 
-float64 arrays, scalar loop bounds, no Python objects, ``cache=True``,
-``fastmath=False`` (runs repeat bit for bit).
-The mass-matrix equation is solved exactly by eliminating x'' and y'' (a Schur
-complement on the beta row): the same solution ``numpy.linalg.solve`` gives on the full
-3x3 matrix, which the NumPy reference in :mod:`drill_twin.model.physics` uses; a test
-checks the two against each other.
+float64 arrays, ``cache=True``, ``fastmath=False`` (runs repeat bit for bit). The mass
+matrix is solved exactly by eliminating x'' and y'' (a Schur complement on the beta row),
+as ``numpy.linalg.solve`` does in :mod:`drill_twin.model.physics` (tested).
 """
 from __future__ import annotations
 
@@ -14,9 +11,10 @@ import math
 import numpy as np
 from numba import njit
 
-from drill_twin.model.physics import (P_AMAX, P_C, P_CL, P_CS, P_D, P_DCOEF, P_DELTA, P_E, P_J, P_K, P_KF,
-                      P_KL, P_KS, P_LAM, P_M, P_MF, P_MR, P_MU, P_MUD, P_PRESCRIBED, P_PSI1,
-                      P_PSI2, P_R, P_TAU, P_VMAX, P_VS)
+from drill_twin.model.physics import (P_AMAX, P_C, P_CL, P_CS, P_D, P_DCOEF, P_DELTA, P_E,
+                                      P_J, P_K, P_KF, P_KL, P_KS, P_LAM, P_M, P_MF, P_MR, P_MU,
+                                      P_MUD, P_PRESCRIBED, P_PSI1, P_PSI2, P_R, P_TAU, P_VMAX,
+                                      P_VS)
 
 _JIT = dict(cache=True, fastmath=False, nogil=True)
 

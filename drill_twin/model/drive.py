@@ -1,17 +1,10 @@
-"""Servo-drive command logic and the virtual motor behind it (no ROS).
+"""Servo-drive command logic, the virtual motor behind it, and the drive track (no ROS).
 
-:class:`DriveController` is what a drive driver does with the commands it receives,
-whether the motor is real or virtual: enable/disable, a latched emergency stop, refusal
-of bad commands, a speed limit, an acceleration ramp on the setpoint and a command
-watchdog. It hands the ramped setpoint to a *motor backend* and reads back the motor
-angle and speed. :class:`VirtualMotor` is the backend used by the lab: a first-order
-velocity loop (docs/design.md, "Servo drive"). A real hardware backend would send
-the setpoint to the drive and return its encoder readings instead.
-
-:class:`DriveTrack` is the other side: the rig and the twin both receive the drive's
-measured motion (``/drive/state``) as time-stamped samples and need the drive speed at
-each of their model sample times; it interpolates them deterministically, so the two
-compute bit-identical inputs from the same messages.
+:class:`DriveController` handles a drive's commands (enable, latched e-stop, refusals,
+speed limit, setpoint ramp, watchdog) and hands the setpoint to a *motor backend*;
+:class:`VirtualMotor` is the lab's backend, a first-order velocity loop (docs/design.md,
+"Servo drive"). :class:`DriveTrack` turns the measured ``/drive/state`` samples into the
+drive speed at the rig's and the twin's model sample times, bit-identically for both.
 
 Example
 -------
@@ -50,11 +43,9 @@ class MotorBackend(Protocol):
 class VirtualMotor:
     """First-order velocity loop tau * dOmega/dt = ref - Omega, angle phi = integral of Omega.
 
-    The loop is integrated exactly for a reference that is linear within the step
-    (the ramp the controller produces), so any ``dt`` is stable and accurate, even a
-    ``dt`` far longer than ``tau``. Because the reference is rate limited to ``a_max``
-    and the loop is first order, the motor acceleration stays within ``a_max`` too
-    (the tracking error obeys de/dt = r' - e/tau, so |e| <= a_max*tau, |Omega'| <= a_max).
+    Integrated exactly for a reference linear within the step (the controller's ramp), so
+    any ``dt`` is stable. With the reference rate limited to ``a_max`` the tracking error
+    obeys de/dt = r' - e/tau, so |e| <= a_max*tau and |Omega'| <= a_max.
 
     Parameters
     ----------
@@ -119,11 +110,9 @@ class DriveController:
     """Servo-drive command logic: enable, latched e-stop, limits, ramp, watchdog.
 
     The controller starts *disabled* with a zero target. While disabled or e-stopped the
-    target is zero and the setpoint ramps down to it at ``max_acceleration``: a
-    controlled stop (IEC 60204-1 stop category 1). The e-stop uses the same
-    deceleration: it is the drive's rated ramp, and stopping the top of the string
-    faster would not stop the bottom-hole assembly faster (that is set by the string's
-    own torsional mode, sqrt(K/J) ~ 19 rad/s here), it would only wind the shaft up more.
+    target is zero and the setpoint ramps down to it at ``max_acceleration`` (IEC 60204-1
+    stop category 1); a faster e-stop would only wind the shaft up more, the bottom-hole
+    assembly stops at the pace of the torsional mode, sqrt(K/J) ~ 19 rad/s.
 
     Parameters
     ----------
@@ -146,14 +135,11 @@ class DriveController:
     def __init__(self, max_speed: float, max_acceleration: float, time_constant: float = 0.05,
                  watchdog_timeout: float = 0.0, motor: MotorBackend | None = None):
         self.motor: MotorBackend = motor if motor is not None else VirtualMotor(time_constant)
-        self._max_speed = 0.0
-        self._max_acc = 0.0
-        self._watchdog = 0.0
+        self._target = 0.0
         self.set_limits(max_speed=max_speed, max_acceleration=max_acceleration,
                         watchdog_timeout=watchdog_timeout)
         self._enabled = False
         self._estopped = False
-        self._target = 0.0
         self._setpoint = self.motor.omega
         self._since_command = 0.0
         self.watchdog_tripped = False
@@ -166,7 +152,6 @@ class DriveController:
         return cls(drive.max_speed, drive.max_acceleration, drive.time_constant,
                    watchdog_timeout)
 
-    # -- state ----------------------------------------------------------------------------
     @property
     def enabled(self) -> bool:
         """True when the drive is enabled (and not e-stopped)."""
@@ -214,7 +199,6 @@ class DriveController:
     def watchdog_timeout(self) -> float:
         return self._watchdog
 
-    # -- configuration --------------------------------------------------------------------
     def set_limits(self, *, max_speed: float | None = None,
                    max_acceleration: float | None = None, time_constant: float | None = None,
                    watchdog_timeout: float | None = None) -> None:
@@ -229,8 +213,7 @@ class DriveController:
                              'must be >= 0 s (0 disables it)')
         if max_speed is not None:
             self._max_speed = float(max_speed)
-            if hasattr(self, '_target'):
-                self._target = min(max(self._target, -self._max_speed), self._max_speed)
+            self._target = min(max(self._target, -self._max_speed), self._max_speed)
         if max_acceleration is not None:
             self._max_acc = float(max_acceleration)
         if time_constant is not None:
@@ -238,7 +221,6 @@ class DriveController:
         if watchdog_timeout is not None:
             self._watchdog = float(watchdog_timeout)
 
-    # -- commands -------------------------------------------------------------------------
     def enable(self, on: bool) -> None:
         """Enable or disable. Enabling while e-stopped is refused; disabling zeroes the target.
 
@@ -298,16 +280,14 @@ class DriveController:
     def halt(self) -> None:
         """Disable and stop the motor at once, without the ramp (the last resort of shutdown).
 
-        Used when a controlled stop is not possible (it timed out, was aborted, or the
-        control loop itself failed). The virtual motor's speed becomes exactly 0; a real
-        backend would remove power (safe torque off) and apply the brake.
+        For when a controlled stop is not possible (timed out, aborted, control loop failed);
+        a real backend removes power (safe torque off) and applies the brake.
         """
         self._enabled = False
         self._target = 0.0
         self._setpoint = 0.0
         self.motor.halt()
 
-    # -- time -----------------------------------------------------------------------------
     def step(self, dt: float) -> tuple[float, float]:
         """Advance ``dt`` s: watchdog, setpoint ramp, motor. Returns (phi rad, omega rad/s)."""
         if not (math.isfinite(dt) and dt >= 0.0):
@@ -337,19 +317,14 @@ class DriveController:
 class DriveTrack:
     """Time-stamped drive samples -> drive speed and angle at model sample times.
 
-    Samples are ``(t_ns, phi, omega)`` from ``/drive/state``. :meth:`offer` applies the
-    stream policy and says why a sample was dropped (see ``DROP_REASONS``): a non-finite
-    angle or speed, a speed beyond ``max_speed`` (implausible for any allowed drive), a
-    stamp equal to the newest one (duplicate) or older (out of order), a stamp further
-    than ``max_lead_ns`` ahead of the consumer's clock (future: one such sample would
-    otherwise make every correct sample after it look out of order). Dropped samples
-    leave the track unchanged, so between two accepted samples the speed is interpolated
-    across the dropped one; gaps are not filled in (the consumer decides when the stream
-    is stale). :meth:`omega_at` interpolates linearly between samples and holds the
-    first/last value outside them. Interpolation works on times relative to a sample
-    (exact integers in float64 for spans below 104 days), so the result does not depend
-    on which older samples were pruned: two consumers given the same messages get
-    bit-identical speeds.
+    Samples are ``(t_ns, phi, omega)`` from ``/drive/state``. :meth:`offer` drops (and
+    names, see ``DROP_REASONS``) non-finite samples, speeds beyond ``max_speed``, duplicate
+    or older stamps, and stamps more than ``max_lead_ns`` ahead of the consumer's clock
+    (one would make every correct sample after it look out of order). Dropped samples
+    leave the track unchanged; gaps are not filled in (the consumer decides when the
+    stream is stale). :meth:`omega_at` interpolates linearly and holds the first/last
+    value outside; times are taken relative to a sample (exact in float64 below 104 days),
+    so pruning does not change the result and two consumers get bit-identical speeds.
     """
 
     #: why :meth:`offer` drops a sample
@@ -436,12 +411,3 @@ class DriveTrack:
         i = int(np.searchsorted(np.asarray(self._t, dtype=np.int64), before_ns, 'right')) - 1
         if i > 0:
             del self._t[:i], self._phi[:i], self._omega[:i]
-
-    def clear(self) -> None:
-        self._t.clear()
-        self._phi.clear()
-        self._omega.clear()
-
-
-__all__ = ['DriveController', 'DriveTrack', 'MotorBackend', 'VirtualMotor', 'CommandRejected',
-           'STANDSTILL_SPEED']

@@ -6,11 +6,9 @@ State vector ``s`` (8 floats, SI units)::
 
 x, y: rotor-centre displacement in the stationary (stator) frame, m; beta: absolute rotor
 angle, rad; phi: drive angle, rad; omega_d: drive speed, rad/s. The twist is
-Theta = beta - phi.
-
-This module holds the plain-NumPy right-hand side (:func:`rhs_reference`), written for
-clarity and solved with ``numpy.linalg.solve`` on the full 3x3 mass matrix. The compiled
-kernels in :mod:`drill_twin.model._numba_kernels` must agree with it (tested).
+Theta = beta - phi. :func:`rhs_reference` solves the full 3x3 mass matrix with
+``numpy.linalg.solve``; the compiled kernels in :mod:`drill_twin.model._numba_kernels`
+must agree with it (tested).
 
 Departures from the paper (docs/design.md, "Departures from the paper"):
 
@@ -172,8 +170,7 @@ def outputs_reference(s: np.ndarray, p: np.ndarray, omega_cmd: float) -> np.ndar
 def energy(s: np.ndarray, p: np.ndarray) -> float:
     """Mechanical energy (kinetic + shaft + contact springs), in J.
 
-    Conserved when every damping, friction, mud circulation and the drive motion are
-    off (a test uses this).
+    Conserved when every damping, friction, mud circulation and the drive motion are off.
     """
     q_dot = s[3:6]
     kinetic = 0.5 * q_dot @ mass_matrix(s, p) @ q_dot

@@ -39,7 +39,17 @@ class SpeedProfile:
     @classmethod
     def parse_steps_rpm(cls, text: str) -> 'SpeedProfile':
         """``'0:50,20:100'`` -> 50 rpm from 0 s, 100 rpm from 20 s."""
-        times, speeds = _parse_pairs(text, '--steps-rpm', 'T:RPM')
+        times, speeds = [], []
+        for item in text.split(','):
+            parts = item.strip().split(':')
+            try:
+                if len(parts) != 2:
+                    raise ValueError
+                times.append(float(parts[0]))
+                speeds.append(float(parts[1]))
+            except ValueError:
+                raise ConfigError(f'--steps-rpm {text!r} is invalid: expected T:RPM,T:RPM,... '
+                                  f'(for example 0:50,20:100)') from None
         if times[0] != 0.0:
             times, speeds = [0.0] + times, [0.0] + speeds
         return cls('steps', tuple(times), tuple(s * RPM for s in speeds))
@@ -67,18 +77,3 @@ class SpeedProfile:
     @property
     def max_abs(self) -> float:
         return max(abs(s) for s in self.speeds)
-
-
-def _parse_pairs(text: str, option: str, form: str) -> tuple[list[float], list[float]]:
-    times, values = [], []
-    for item in text.split(','):
-        parts = item.strip().split(':')
-        try:
-            if len(parts) != 2:
-                raise ValueError
-            times.append(float(parts[0]))
-            values.append(float(parts[1]))
-        except ValueError:
-            raise ConfigError(f'{option} {text!r} is invalid: expected {form},{form},... '
-                              f'(for example 0:50,20:100)') from None
-    return times, values

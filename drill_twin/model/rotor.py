@@ -11,6 +11,7 @@ Example
 """
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -19,7 +20,7 @@ import numpy as np
 from drill_twin.model import _numba_kernels as K
 from drill_twin.config import Config
 from drill_twin.errors import DrillTwinError
-from drill_twin.model.physics import COL, N_OUT, OUT_NAMES, initial_state, pack_params
+from drill_twin.model.physics import COL, N_OUT, initial_state, pack_params
 
 
 class ModelDivergedError(DrillTwinError):
@@ -49,10 +50,6 @@ class Outputs:
 
     def __len__(self) -> int:
         return self.data.shape[0]
-
-    @property
-    def names(self) -> tuple[str, ...]:
-        return OUT_NAMES
 
 
 def substeps(sample_dt: float, max_dt: float) -> tuple[int, float]:
@@ -143,17 +140,11 @@ class Model:
         return Outputs(t_ns, out)
 
 
-_WARM = False
-
-
+@functools.cache
 def warm() -> None:
     """Compile (or load from cache) every kernel before the first real-time tick."""
-    global _WARM
-    if _WARM:
-        return
     p = pack_params(Config())
     s = initial_state(Config(), 1.0)
     out = np.empty((2, N_OUT))
     K.integrate(s, p, np.ones(2), 1e-4, 2, out)
     K.outputs(s, p, 1.0, out[0])
-    _WARM = True

@@ -1,16 +1,9 @@
 """Linear stability of the centred, spinning rotor (the mud-whirl threshold).
 
-Linearised about x = y = 0 at constant spin Omega (no unbalance, no contact), the lateral
-equations with the Muszynska mud force are
-
-    M_l q'' + C q' + K q = 0,   q = (x, y)
-    C = [[c_l + D, 2 lam Omega m_f], [-2 lam Omega m_f, c_l + D]]
-    K = [[k_l + k_f - lam^2 Omega^2 m_f, lam Omega D], [-lam Omega D, k_l + k_f - ...]]
-
-The cross-coupled stiffness lam*Omega*D feeds the forward whirl mode; it goes unstable
-when lam*Omega exceeds sqrt(k / (M_l a^2 - 2 m_f a + m_f)), a = D / (c_l + D) (set
-s = i w in the complex form): the oil-whirl mechanism behind the paper's change of regime
-between 50 and 100 rpm (docs/design.md, "Linear stability").
+The lateral equations with the Muszynska mud force, linearised about x = y = 0 at constant
+spin (no unbalance, no contact): M_l q'' + C q' + K q = 0, q = (x, y). The cross-coupled
+stiffness lam*Omega*D drives the forward whirl mode unstable above a threshold speed
+(docs/design.md, "Linear stability").
 """
 from __future__ import annotations
 
@@ -60,7 +53,10 @@ def whirl_threshold(cfg: Config, omega_max: float = 100.0) -> float:
 
 
 def whirl_threshold_closed_form(cfg: Config) -> float:
-    """The closed-form threshold (rad/s) for the shipped case k_f = 0, no D growth."""
+    """The closed-form threshold (rad/s) for the shipped case k_f = 0, no D growth.
+
+    lam*Omega_th = sqrt(k_l / (M_l a^2 - 2 m_f a + m_f)), a = D / (c_l + D).
+    """
     mf, d = cfg.mud.added_mass, cfg.mud.damping
     ml = cfg.rotor.mass + cfg.unbalance.mass + mf
     a = d / (cfg.shaft.lateral_damping + d)
