@@ -1,13 +1,10 @@
 """Sample buffers of the live analysis: ordering, drop and gap policy, causal low-pass.
 
-Per stream, on the sample stamps (integer ns): a sample with a NaN/inf component is
-dropped and counted (``nan``); a stamp equal to the last accepted one (``duplicate``) or
-earlier (``out_of_order``) is dropped and counted, so buffers stay strictly increasing;
-an interval longer than ``GAP_FACTOR`` nominal periods is a gap (kept; gap and missing
-samples counted), and after more than ``RESET_GAP_PERIODS`` periods the filter restarts
-from the steady state of the next sample. The nominal period is ``1 / sample_rate`` or,
-with ``sample_rate = 0``, the median of the first ``PREROLL`` intervals (re-estimated
-every 1024 samples); filtered samples are released once it is known.
+On the stamps (integer ns): non-finite, duplicate and out-of-order samples are dropped and
+counted, so buffers stay strictly increasing; an interval over ``GAP_FACTOR`` nominal
+periods is a gap (counted), over ``RESET_GAP_PERIODS`` it restarts the filter. The nominal
+period is ``1 / sample_rate`` or (``sample_rate = 0``) the median of the first ``PREROLL``
+intervals, re-estimated every 1024 samples; filtered samples are released once it is known.
 """
 from __future__ import annotations
 
@@ -19,9 +16,6 @@ import numpy as np
 from drill_twin.contract.units import NS_PER_S as NS
 from drill_twin.errors import AnalysisError, ConfigError
 from drill_twin.signals.dsp import StreamingLowpass
-
-__all__ = ['COUNTERS', 'FilteredStream', 'SampleBuffer', 'StreamSettings', 'ACCEPTED', 'GAP',
-           'NAN', 'DUPLICATE', 'OUT_OF_ORDER']
 
 #: Status of :meth:`SampleBuffer.append`.
 ACCEPTED, GAP, NAN, DUPLICATE, OUT_OF_ORDER = 'accepted', 'gap', 'nan', 'duplicate', \
@@ -93,9 +87,9 @@ class SampleBuffer:
         if n:
             last = int(self._t[n - 1])
             if t_ns <= last:
-                kind = 'duplicate' if t_ns == last else 'out_of_order'
-                self.counts[kind] += 1
-                return DUPLICATE if t_ns == last else OUT_OF_ORDER
+                status = DUPLICATE if t_ns == last else OUT_OF_ORDER
+                self.counts[status] += 1
+                return status
             dt = t_ns - last
             self.last_interval_ns = dt
             if self.dt_ns and dt > GAP_FACTOR * self.dt_ns:

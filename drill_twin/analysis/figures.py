@@ -1,14 +1,8 @@
 """The report's figures (PNG), in the style of the paper's Figs. 5-8.
 
-Matplotlib's object-oriented API on the Agg canvas (``Figure`` + ``FigureCanvasAgg``): no
-pyplot, no global figure registry, no GUI backend, whatever ``MPLBACKEND`` says. One
-column (or one colour) per run, so two runs -- 50 vs 100 rpm, simulation vs measurement --
-sit side by side.
-
-Long records are drawn without losing their envelope: a line of more than
-``MAX_LINE_POINTS`` samples keeps the minimum and the maximum of every bucket of samples
-(:func:`envelope`). The orbit shows the last ``ORBIT_TAIL_S`` seconds of the analysis
-span at full rate.
+Matplotlib's object API on the Agg canvas (no pyplot, whatever ``MPLBACKEND`` says); one
+column or colour per run. Lines over ``MAX_LINE_POINTS`` samples are drawn as their
+min/max envelope; the orbit shows the last ``ORBIT_TAIL_S`` s of the span at full rate.
 """
 from __future__ import annotations
 
@@ -21,9 +15,6 @@ from matplotlib.figure import Figure
 import numpy as np
 
 from drill_twin.analysis.run import RunAnalysis, Series
-
-__all__ = ['make_figures', 'envelope', 'new_figure', 'save_png', 'MAX_LINE_POINTS',
-           'ORBIT_TAIL_S', 'RUN_COLOURS']
 
 #: Longest line drawn as is (samples); longer ones are reduced to a min/max envelope.
 MAX_LINE_POINTS = 6000
@@ -86,8 +77,6 @@ def _shade_skip(ax: Any, run: RunAnalysis) -> None:
         ax.axvspan(w.start_s, w.analysis_start_s, color='0.85', zorder=0, lw=0)
 
 
-# --------------------------------------------------------------------------- orbit
-
 _ORBIT_LINES = (
     (('disp_int_x', 'disp_int_y'), dict(color='0.45', lw=0.5, ls=':'), 'from accelerometer'),
     (('disp_x', 'disp_y'), dict(color='tab:blue', lw=0.6), 'primary'),
@@ -146,8 +135,6 @@ def orbit_figure(runs: Sequence[RunAnalysis], path: Path) -> bool:
     return True
 
 
-# --------------------------------------------------------------------------- histories
-
 _HISTORY_ROWS = (
     ('acceleration (m/s$^2$)', ('accel_x', 'accel_y'), 1.0, None),
     ('velocity (mm/s)', ('vel_x', 'vel_y'), 1e3, ('vel_int_x',)),
@@ -184,8 +171,6 @@ def time_history_figure(runs: Sequence[RunAnalysis], path: Path) -> bool:
     save_png(fig, path)
     return True
 
-
-# --------------------------------------------------------------------------- forces
 
 def forces_figure(runs: Sequence[RunAnalysis], path: Path) -> bool:
     """Mud-force magnitude (linear and log) and contact force, runs overlaid (Fig. 6)."""
@@ -229,8 +214,6 @@ def forces_figure(runs: Sequence[RunAnalysis], path: Path) -> bool:
     save_png(fig, path)
     return True
 
-
-# --------------------------------------------------------------------------- spectra
 
 _PSD_ROWS = (
     ('displacement (m$^2$/Hz)', ('disp_x', 'disp_y', 'disp_int_x', 'twin_disp_x')),

@@ -1,12 +1,9 @@
 """Live analysis of the rig and twin streams: the ROS-free core of the ``analysis`` node.
 
-Streams (the node maps topics onto them): ``rig_accel``, ``twin_accel`` (x-y
-acceleration, m/s^2, causally low-passed on arrival, :mod:`drill_twin.analysis.buffers`),
-``truth``, ``twin_state`` (x-y rotor-centre position, m) and ``drive`` (drive speed,
-rad/s). Every ``period`` s :meth:`LiveAnalyzer.analyse` takes the last ``window`` s of
-each stream, resamples it uniformly, and computes the spectra, the shared metrics
-(:mod:`drill_twin.signals.metrics`), the orbits, the residuals rig - twin and a status
-(OK / WARN / ERROR with reasons).
+Streams: ``rig_accel``, ``twin_accel`` (x-y acceleration, m/s^2, causally low-passed on
+arrival), ``truth``, ``twin_state`` (x-y rotor centre, m) and ``drive`` (speed, rad/s).
+:meth:`LiveAnalyzer.analyse` takes the last ``window`` s of each, resampled uniformly:
+spectra, shared metrics, orbits, residuals rig - twin and a status (OK / WARN / ERROR).
 """
 from __future__ import annotations
 
@@ -23,9 +20,6 @@ from drill_twin.errors import AnalysisError, ConfigError
 from drill_twin.signals.metrics import spectrum_metrics, sync_frequency
 from drill_twin.signals.orbit import orbit_metrics
 from drill_twin.signals.spectra import psd
-
-__all__ = ['AnalysisResult', 'AnalysisSettings', 'LiveAnalyzer', 'PSD_ROWS',
-           'settings_specs', 'OK', 'WARN', 'ERROR']
 
 OK, WARN, ERROR = 0, 1, 2
 #: Shortest record (s) analysed (or the whole window if shorter).
@@ -87,25 +81,11 @@ def settings_specs() -> dict[str, tuple[Any, dict]]:
 
 @dataclass
 class AnalysisResult:
-    """What one analysis pass found.
+    """What one analysis pass found: spectra, named metrics (units in the key names), the
+    level (OK, WARN or ERROR) and the messages saying why it is not OK."""
 
-    Attributes
-    ----------
-    frequency_hz : ndarray
-        Common frequency axis of the spectra, Hz (empty when no stream had enough data).
-    psd : dict
-        ``PSD_ROWS[1:]`` name -> PSD on ``frequency_hz``: (m/s^2)^2/Hz for the
-        accelerations, m^2/Hz for the positions; NaN rows for streams without data.
-    metrics : dict
-        Named numbers (and the whirl directions), units in the key names.
-    level : int
-        OK, WARN or ERROR.
-    messages : list of str
-        Why the level is not OK.
-    """
-
-    frequency_hz: np.ndarray
-    psd: dict
+    frequency_hz: np.ndarray     # axis of the spectra, Hz; empty: no stream had enough data
+    psd: dict                    # PSD_ROWS[1:] -> (m/s^2)^2/Hz or m^2/Hz; NaN without data
     metrics: dict
     level: int = OK
     messages: list = field(default_factory=list)
@@ -177,7 +157,6 @@ class LiveAnalyzer:
         out['drive'] = self.drive
         return out
 
-    # -- input ----------------------------------------------------------------------------
     def add_accel(self, name: str, t_ns: int, x: float, y: float) -> list:
         """Add an acceleration sample (m/s^2); return the filtered samples released."""
         return self.accel[name].push(t_ns, (x, y))
@@ -205,7 +184,6 @@ class LiveAnalyzer:
                 return stream.fs or stream.raw.rate_hz
         return None
 
-    # -- analysis -------------------------------------------------------------------------
     def analyse(self) -> AnalysisResult:
         """Spectra, metrics, residuals and status over the last ``window`` s."""
         window_ns = int(self.settings.window * NS)

@@ -1,10 +1,8 @@
 """The paper's offline processing of a recording (docs/design.md, Analysis).
 
-:func:`process` takes a :class:`~drill_twin.recording.dataset.Recording`: zero-phase
-Butterworth low-pass of every signal (:mod:`drill_twin.analysis.series`), start-up skip
-(:func:`choose_skip`), Welch PSDs with the shared metrics
-(:mod:`drill_twin.signals.metrics`), orbit and whirl metrics against the clearance, and
-force statistics. Displacement is ``/rig/truth`` when recorded, else integrated from
+:func:`process`: zero-phase low-pass of every signal, start-up skip (:func:`choose_skip`),
+Welch PSDs with the shared metrics, orbit and whirl metrics against the clearance, force
+statistics. Displacement is ``/rig/truth`` when recorded, else integrated from
 ``/rig/accel``; with both, the integrated orbit is reported beside the truth as a check.
 """
 from __future__ import annotations
@@ -27,9 +25,6 @@ from drill_twin.signals.metrics import (signal_stats, spectrum_metrics, sync_fre
 from drill_twin.signals.orbit import orbit_metrics
 from drill_twin.signals.spectra import (LOW_FREQUENCY_FLOOR_HZ, psd, spectrogram,
                                         welch_segments, whirl_psd)
-
-__all__ = ['analyze', 'choose_skip', 'drive_speed', 'drive_summary', 'process',
-           'speed_varies']
 
 #: Orbits analysed: summary key -> (x, y) series.
 ORBITS = (('orbit', ('disp_x', 'disp_y')), ('orbit_integrated', ('disp_int_x', 'disp_int_y')),
@@ -78,17 +73,17 @@ def speed_varies(rec: Recording, t: Optional[np.ndarray], w: Optional[np.ndarray
     return spread > max(0.05 * abs(float(np.mean(half))), 0.1)
 
 
-def choose_skip(rec: Recording, settings: AnalysisSettings) -> tuple[float, str, float]:
+def choose_skip(rec: Recording, settings: AnalysisSettings,
+                drive: Optional[tuple[np.ndarray, np.ndarray]], varies: bool
+                ) -> tuple[float, str, float]:
     """Start-up transient to discard, s from the window start.
 
     Rule (when ``settings.skip_s`` is None): the larger of ``skip_fraction`` (25 %) of the
     window and the time the drive speed takes to settle (stay within
     ``settle_tolerance``, 2 %, of its median over the last quarter of the window), capped
-    at half the window. The drive settles in about a second, but the rotor's lateral free
-    whirl decays far more slowly (a 50 rpm orbit needs tens of seconds), hence the 25 %
-    floor. When the speed changes within the window (several commands, or a spread of the
-    drive speed over the second half of more than 5 %) only the 25 % rule applies and the
-    spectrogram shows the whole window.
+    at half the window (the rotor's free whirl decays far more slowly than the drive
+    settles, hence the 25 % floor). When the speed ``varies`` (:func:`speed_varies`) only
+    the 25 % rule applies. ``drive`` is :func:`drive_speed`.
 
     Returns
     -------
@@ -101,7 +96,6 @@ def choose_skip(rec: Recording, settings: AnalysisSettings) -> tuple[float, str,
     """
     w0, w1 = rec.window_start_s, rec.window_end_s
     dur = w1 - w0
-    drive = drive_speed(rec)
     settle = math.nan
     if drive is not None:
         settle = _settle_time(drive[0], drive[1], (w0, w1), settings.settle_tolerance)
@@ -109,7 +103,6 @@ def choose_skip(rec: Recording, settings: AnalysisSettings) -> tuple[float, str,
         skip, rule = float(settings.skip_s), 'given (--skip)'
     else:
         frac = settings.skip_fraction * dur
-        varies = speed_varies(rec, *(drive or (None, None)), (w0, w1))
         if drive is None or varies:
             skip = frac
             rule = (f'{100 * settings.skip_fraction:g} % of the window'
@@ -281,11 +274,11 @@ def process(recording: Recording, settings: Optional[AnalysisSettings] = None, *
     settings = settings or AnalysisSettings()
     rec = recording
     notes: list[str] = []
-    skip, rule, settle = choose_skip(rec, settings)
-    span = (rec.window_start_s + skip, rec.window_end_s)
     drive_arr = drive_speed(rec)
     varies = speed_varies(rec, *(drive_arr or (None, None)),
                           (rec.window_start_s, rec.window_end_s))
+    skip, rule, settle = choose_skip(rec, settings, drive_arr, varies)
+    span = (rec.window_start_s + skip, rec.window_end_s)
     drive = drive_summary(rec, drive_arr, span, varies, settle, notes)
     f_sync = drive.sync_frequency_hz
     rates = [s.rate_hz for s in rec.streams.values() if s.rate_hz]

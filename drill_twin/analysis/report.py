@@ -15,14 +15,10 @@ from drill_twin.analysis.figures import make_figures
 from drill_twin.analysis.run import RunAnalysis
 from drill_twin.errors import AnalysisError
 
-__all__ = ['KEY_ROWS', 'SCHEMA', 'SCHEMA_VERSION', 'build_summary', 'comparison_table',
-           'format_text_summary', 'json_safe', 'write_report']
-
 #: Version of the ``summary.json`` schema: bump when a key is removed or changes meaning
 #: (adding a key is compatible).
 SCHEMA_VERSION = 1
 SCHEMA = f'drill_twin.analysis/{SCHEMA_VERSION}'
-
 
 #: Rows of the key-number table: (label, unit, path into the run summary, scale).
 KEY_ROWS: list[tuple[str, str, tuple[str, ...], float]] = [
@@ -62,16 +58,12 @@ KEY_ROWS: list[tuple[str, str, tuple[str, ...], float]] = [
 ]
 
 
-def _lookup(d: dict, path: tuple[str, ...]) -> Any:
-    for key in path:
-        if not isinstance(d, dict) or key not in d:
-            return None
-        d = d[key]
-    return d
-
-
 def _value(run: dict, path: tuple[str, ...], scale: float) -> Any:
-    v = _lookup(run, path)
+    v: Any = run
+    for key in path:
+        if not isinstance(v, dict) or key not in v:
+            return None
+        v = v[key]
     if isinstance(v, (int, float)) and not isinstance(v, bool):
         return None if not math.isfinite(v) else v * scale
     return v
@@ -133,11 +125,7 @@ def build_summary(runs: Sequence[RunAnalysis], figures: Optional[dict[str, str]]
 def _fmt(v: Any) -> str:
     if v is None:
         return '-'
-    if isinstance(v, str):
-        return v
-    if isinstance(v, bool):
-        return str(v)
-    if isinstance(v, int):
+    if isinstance(v, (str, int)):
         return str(v)
     if v == 0:
         return '0'

@@ -18,9 +18,6 @@ from drill_twin.signals.metrics import SignalStats, SpectrumMetrics, WhirlMetric
 from drill_twin.signals.orbit import OrbitMetrics
 from drill_twin.signals.validate import MAX_ORDER
 
-__all__ = ['AnalysisSettings', 'DriveSummary', 'ForceSummary', 'OrbitSummary', 'RunAnalysis',
-           'Series', 'SignalSummary', 'Spectrogram', 'WindowSummary']
-
 
 @dataclass(frozen=True)
 class AnalysisSettings:
@@ -211,7 +208,7 @@ class OrbitSummary:
 
     def to_json(self) -> dict[str, Any]:
         m = self.metrics
-        out = m.as_dict()
+        out = asdict(m)
         out.update(source=self.source, clearance_m=self.clearance_m,
                    mean_radius_over_clearance=m.mean_radius_m / self.clearance_m,
                    beyond_clearance_fraction=self.beyond_clearance_fraction,
@@ -272,11 +269,6 @@ class RunAnalysis:
     spectrogram: Optional[Spectrogram] = None
     f_sync: Optional[float] = None
     span_s: tuple[float, float] = (0.0, 0.0)
-
-    @property
-    def speed_varies(self) -> bool:
-        """True when the drive speed changes within the window (steps, ramp)."""
-        return self.drive.speed_varies
 
     @property
     def summary(self) -> dict[str, Any]:

@@ -1,9 +1,7 @@
-"""Time-domain signal processing for the rig and the twin: low-pass filters, integration.
+"""Time-domain signal processing: Butterworth low-pass (causal and zero-phase), integration.
 
-Plain NumPy/SciPy, no ROS. Time runs along axis 0; extra axes are channels. The causal
-:class:`StreamingLowpass` is for live data (it delays the signal), the zero-phase
-:func:`zero_phase_lowpass` for whole records offline (docs/design.md, Analysis). Bad
-input raises :class:`~drill_twin.errors.AnalysisError` naming the value and what is allowed.
+Time runs along axis 0, extra axes are channels; bad input raises
+:class:`~drill_twin.errors.AnalysisError` naming the value and what is allowed.
 """
 from __future__ import annotations
 
@@ -20,13 +18,8 @@ from drill_twin.errors import AnalysisError
 from drill_twin.signals.validate import (check_corner, check_fs, check_int, check_order,
                                          check_signal)
 
-__all__ = ['design_lowpass', 'StreamingLowpass', 'zero_phase_lowpass', 'integrate_acceleration',
-           'integration_gain']
-
 FloatArray = NDArray[np.float64]
 
-
-# --------------------------------------------------------------------------- filters
 
 def design_lowpass(fs: float, cutoff: float = 20.0, order: int = 3) -> FloatArray:
     """Design a digital Butterworth low-pass as second-order sections.
@@ -59,13 +52,10 @@ def design_lowpass(fs: float, cutoff: float = 20.0, order: int = 3) -> FloatArra
 class StreamingLowpass:
     """Causal Butterworth low-pass for a live multi-channel stream.
 
-    The filter state (``zi`` of :func:`scipy.signal.sosfilt`) is carried between calls,
-    so the output does not depend on how the stream is cut into blocks: feeding it
-    sample by sample (:meth:`step`), in blocks of any size (:meth:`process`) or both
-    mixed gives the same samples as one ``sosfilt`` over the whole record. On the first
-    sample the state is set to the steady state of a constant input equal to that
-    sample (``sosfilt_zi(sos) * x0``), so a signal sitting at an offset shows no
-    start-up transient.
+    The filter state is carried between calls: :meth:`step`, :meth:`process` (blocks of
+    any size) or both mixed give the samples of one ``sosfilt`` over the whole record. The
+    first sample sets the state to the steady state of a constant input equal to it
+    (``sosfilt_zi(sos) * x0``): no start-up transient.
 
     Parameters
     ----------
@@ -82,8 +72,7 @@ class StreamingLowpass:
     -----
     The filter is causal, hence delayed (docs/design.md, Analysis): compare it only with
     other causally filtered signals, or use :func:`zero_phase_lowpass` offline.
-    :meth:`step` runs the recursion of ``sosfilt`` in the same operation order on Python
-    floats, which is cheaper for a single sample (bench/README.md).
+    :meth:`step` runs the recursion of ``sosfilt`` in the same order on Python floats.
     """
 
     def __init__(self, fs: float, cutoff: float = 20.0, order: int = 3, *,
@@ -99,7 +88,6 @@ class StreamingLowpass:
         self._n_fixed = n_channels
         self.reset()
 
-    # -- state ----------------------------------------------------------------------
     def reset(self) -> None:
         """Forget the state; the next sample re-initialises it to steady state."""
         self.n_channels: int | None = self._n_fixed
@@ -110,12 +98,6 @@ class StreamingLowpass:
     def initialised(self) -> bool:
         """True once a sample has been seen since construction or :meth:`reset`."""
         return self._zi is not None or self._zl is not None
-
-    @property
-    def state(self) -> FloatArray | None:
-        """Copy of the filter state, shape (n_sections, 2, n_channels), or None."""
-        self._to_array()
-        return None if self._zi is None else self._zi.copy()
 
     def _to_array(self) -> None:
         if self._zl is not None:
@@ -136,7 +118,6 @@ class StreamingLowpass:
             raise AnalysisError(
                 f'{what} has {n_ch} channel(s) but this filter carries {self.n_channels}')
 
-    # -- filtering ------------------------------------------------------------------
     def process(self, block: ArrayLike) -> FloatArray:
         """Filter the next block of samples.
 
@@ -268,8 +249,6 @@ def zero_phase_lowpass(x: ArrayLike, fs: float, cutoff: float = 20.0,
             f'({exc})') from None
 
 
-# --------------------------------------------------------------------------- integration
-
 def integration_gain(f: ArrayLike, highpass: float = 0.3, order: int = 2) -> Any:
     """Amplitude factor :func:`integrate_acceleration` applies at frequency ``f`` (Hz).
 
@@ -283,11 +262,7 @@ def integration_gain(f: ArrayLike, highpass: float = 0.3, order: int = 2) -> Any
 
 
 def _dct_highpass(x: FloatArray, fs: float, highpass: float, order: int) -> FloatArray:
-    """Zero-phase high-pass with a Butterworth magnitude, applied in the DCT-II domain.
-
-    The DCT-II is the DFT of the record mirrored about its ends, so the periodic
-    extension has no jump and the filter causes no wrap-around leakage.
-    """
+    """Zero-phase Butterworth-magnitude high-pass in the DCT-II domain (mirror: no wrap)."""
     n = x.shape[0]
     c = sp_fft.dct(x, type=2, axis=0, norm='ortho')
     gain = integration_gain(np.arange(n) * (fs / (2.0 * n)), highpass, order)
@@ -310,12 +285,10 @@ def integrate_acceleration(a: ArrayLike, fs: float, *, highpass: float | None = 
        ``highpass``) on each result, applied in the DCT domain (mirror extension, no
        wrap-around) to remove the random-walk drift that noise integrates into.
 
-    The high-pass is applied once per output -- not after every integration step -- so
-    the in-band amplitude factor is :func:`integration_gain` (0.9916 at 0.83 Hz, 0.9995
-    at 1.67 Hz with the defaults); trapezoidal integration itself is phase-exact and its
-    gain error is ``(w dt)**2 / 12``, 2e-6 at 0.83 Hz and 1 kHz. Keep ``highpass`` a few
-    times below the band of interest; results are least reliable within about
-    ``1 / highpass`` seconds of either end.
+    The high-pass is applied once per output, so the in-band amplitude factor is
+    :func:`integration_gain`; trapezoidal integration is phase-exact with a gain error of
+    ``(w dt)**2 / 12``. Keep ``highpass`` a few times below the band of interest; results
+    are least reliable within about ``1 / highpass`` seconds of either end.
 
     Parameters
     ----------

@@ -1,10 +1,8 @@
 """Response metrics shared by the offline report, the live analysis and the sweep.
 
-Spectral metrics of a one-sided PSD (dominant frequency, synchronous ratio, harmonic
-shares), whirl metrics of the two-sided spectrum of ``x + i y``, signal statistics and
-the synchronous frequency of a drive speed. Content at or below
-:data:`~drill_twin.signals.spectra.LOW_FREQUENCY_FLOOR_HZ` is drift, not dynamics, in
-every one of them.
+Metrics of a one-sided PSD, of the two-sided whirl spectrum of ``x + i y``, signal
+statistics and the synchronous frequency; content at or below
+:data:`~drill_twin.signals.spectra.LOW_FREQUENCY_FLOOR_HZ` is drift in all of them.
 """
 from __future__ import annotations
 
@@ -18,9 +16,6 @@ from numpy.typing import ArrayLike
 from drill_twin.errors import AnalysisError
 from drill_twin.signals.spectra import (find_peaks_spectrum, harmonic_bands,
                                         LOW_FREQUENCY_FLOOR_HZ, synchronous_ratio)
-
-__all__ = ['LOW_FREQUENCY_FLOOR_HZ', 'SignalStats', 'SpectrumMetrics', 'WhirlMetrics',
-           'signal_stats', 'spectrum_metrics', 'sync_frequency', 'whirl_metrics']
 
 #: Drive speeds below this (rad/s) have no synchronous frequency.
 MIN_SPEED_RAD_S = 1e-6

@@ -1,27 +1,20 @@
 """Whirl-orbit metrics of the rotor centre (x, y) in the stationary stator frame.
 
-Conventions (docs/design.md, Interface contract): x, y in m, origin at the stator (borehole)
-centre, z up. *Forward* whirl is counter-clockwise seen from +z -- a positive angular
-rate of the rotor centre about +z, the same sense as positive drive rotation --
-*backward* whirl is clockwise. The paper's descriptors map onto the metrics as follows:
-"lower radial spread closer to the centre of the stator" is ``radial_spread_m`` and
-``mean_radius_m`` (both measured from the stator centre, where the contact condition
-``r > delta`` lives); a "thin annulus" is a small ``radial_spread_m`` relative to
-``mean_radius_m``; a circular orbit has ``aspect_ratio`` near 1.
+x, y in m from the stator centre, z up (docs/design.md, Interface contract). *Forward*
+whirl is counter-clockwise seen from +z (the sense of positive drive rotation),
+*backward* clockwise. The paper's "radial spread" and "thin annulus" are
+``radial_spread_m`` against ``mean_radius_m``; a circular orbit has ``aspect_ratio`` ~1.
 """
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 import math
-from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike
 
 from drill_twin.errors import AnalysisError
 from drill_twin.signals.validate import check_fs, check_signal
-
-__all__ = ['orbit_metrics', 'OrbitMetrics', 'MIN_CONSISTENCY', 'STATIONARY_TOL_M']
 
 #: Orbits that never leave the orbit centre by more than this (m) are stationary:
 #: ``whirl_direction == 'none'``.
@@ -52,10 +45,6 @@ class OrbitMetrics:
     whirl_consistency: float
     n_samples: int
     duration_s: float
-
-    def as_dict(self) -> dict[str, Any]:
-        """The fields as a dict, in declaration order."""
-        return asdict(self)
 
 
 def orbit_metrics(x: ArrayLike, y: ArrayLike, *, fs: float | None = None,
@@ -140,11 +129,8 @@ def orbit_metrics(x: ArrayLike, y: ArrayLike, *, fs: float | None = None,
         duration = float(ta[-1] - ta[0])
 
     r = np.hypot(xa, ya)
-    # Centre = mean position. Over a record that is not a whole number of turns the
-    # mean is biased by up to ~R / (pi * turns), and so are the shape and the angle
-    # measured about it; so, once the whirl is established, centre and shape are
-    # re-estimated over the longest leading span of whole turns (twice: the span
-    # depends on the centre).
+    # The mean over a part turn is biased, so once the whirl is established centre and
+    # shape are re-estimated over whole turns (twice: the span depends on the centre).
     cx, cy = float(xa.mean()), float(ya.mean())
     theta = _polar_angle(xa, ya, cx, cy)
     consistency = _consistency(theta)
@@ -173,21 +159,17 @@ def orbit_metrics(x: ArrayLike, y: ArrayLike, *, fs: float | None = None,
     aspect = math.nan if stationary else semi_minor / semi_major
 
     swept = float(theta[-1] - theta[0])
-    if stationary or consistency < MIN_CONSISTENCY:
-        direction, freq = 'none', 0.0
-    else:
-        direction = 'forward' if swept > 0 else 'backward'
-        if tt is None:
-            freq = math.nan
-        elif n_turns >= 1:
-            # Whole turns over the (interpolated) time they took: exact for any
-            # periodic orbit, however eccentric.
-            t_end = float(np.interp(k_turns, np.arange(n), tt))
-            freq = math.copysign(n_turns, swept) / (t_end - tt[0])
-        else:
-            freq = swept / (2.0 * math.pi * duration)
+    whirls = not stationary and consistency >= MIN_CONSISTENCY
+    direction = ('forward' if swept > 0 else 'backward') if whirls else 'none'
     if tt is None:
         freq = math.nan
+    elif not whirls:
+        freq = 0.0
+    elif n_turns >= 1:
+        t_end = float(np.interp(k_turns, np.arange(n), tt))
+        freq = math.copysign(n_turns, swept) / (t_end - tt[0])
+    else:
+        freq = swept / (2.0 * math.pi * duration)
 
     return OrbitMetrics(cx, cy, float(r.mean()), float(r.std()), float(np.percentile(r, 5)),
                         float(np.percentile(r, 95)), float(r.max()),

@@ -1,6 +1,6 @@
 """Spectra of the rig and twin signals: Welch PSD, whirl PSD, spectrogram, peaks, shares.
 
-Plain NumPy/SciPy, no ROS; time on axis 0, extra axes are channels. Bad input raises
+Time on axis 0, extra axes are channels; bad input raises
 :class:`~drill_twin.errors.AnalysisError` naming the value and what is allowed.
 """
 from __future__ import annotations
@@ -15,23 +15,15 @@ from scipy import signal
 from drill_twin.errors import AnalysisError
 from drill_twin.signals.validate import check_fs, check_int, check_signal, check_spectrum
 
-__all__ = ['LOW_FREQUENCY_FLOOR_HZ', 'PSD_RESOLUTION_HZ', 'SPECTROGRAM_SEGMENT_S',
-           'find_peaks_spectrum', 'harmonic_bands', 'psd', 'spectrogram', 'synchronous_ratio',
-           'welch_segments', 'whirl_psd']
-
-#: Target frequency resolution of :func:`psd` (Hz): 10 s segments at any rate, so the
-#: 0.83 Hz and 1.67 Hz drive lines sit 8.3 and 16.7 bins from DC and features 0.2 Hz
-#: apart are resolved.
+#: Target frequency resolution of :func:`psd` (Hz): 10 s segments at any rate.
 PSD_RESOLUTION_HZ = 0.1
-#: Default segment length of :func:`spectrogram` (s): 0.25 Hz resolution, a column
-#: every second with 75 % overlap -- enough to follow a 50 -> 100 rpm ramp.
+#: Default segment length of :func:`spectrogram` (s): 0.25 Hz bins, a column a second.
 SPECTROGRAM_SEGMENT_S = 4.0
 #: Shortest record :func:`psd` accepts (samples).
 MIN_PSD_SAMPLES = 16
 
 #: Hz. Peaks at or below it are not reported and its bins are left out of every power
-#: total: the half-width of the Hann main lobe at the standard 0.1 Hz bins, where a
-#: record's mean and drift leak; below the slowest line of interest (20 rpm, 0.33 Hz).
+#: total: the Hann main-lobe half-width at 0.1 Hz bins, where mean and drift leak.
 LOW_FREQUENCY_FLOOR_HZ = 0.2
 
 FloatArray = NDArray[np.float64]
@@ -42,16 +34,10 @@ def psd(x: ArrayLike, fs: float, *, nperseg: int | None = None,
         detrend: str | bool = 'constant') -> tuple[FloatArray, FloatArray]:
     """One-sided power spectral density by Welch's method.
 
-    Defaults suit 0.8-20 Hz whirl content at a 1 kHz DAQ: Hann segments of
-    :func:`welch_segments` (10 s, 0.1 Hz bins) with 50 % overlap, so a
-    60 s record averages 11 segments. A record shorter than one such segment falls back
-    to a single Hann-windowed periodogram of the whole record (resolution ``fs / n``),
-    i.e. resolution is kept as fine as the record allows rather than traded for
-    averaging.
-
-    Scaling is ``'density'``: ``P`` is in unit**2/Hz and ``sum(P) * df`` equals the
-    window-weighted mean square of the (segment-detrended) signal, i.e. its variance
-    for a stationary signal (Parseval).
+    Defaults: Hann segments of :func:`welch_segments` (10 s, 0.1 Hz bins) with 50 %
+    overlap; a record shorter than one segment gives a single periodogram of the whole
+    record (resolution ``fs / n``). Density scaling: ``sum(P) * df`` is the variance of a
+    stationary signal (Parseval).
 
     Parameters
     ----------
@@ -121,19 +107,20 @@ def whirl_psd(x: ArrayLike, y: ArrayLike, fs: float, *, nperseg: int | None = No
     return f[order], p[order]
 
 
+def _segments(n: int, nperseg: int | None, noverlap: int | None, default: int,
+              quarters: int) -> tuple[int, int]:
+    """Checked segment length and overlap; the default overlap is ``quarters / 4`` of it."""
+    nperseg = default if nperseg is None else check_int(nperseg, 'nperseg', 2, n)
+    if noverlap is None:
+        return nperseg, (quarters * nperseg) // 4
+    return nperseg, check_int(noverlap, 'noverlap', 0, nperseg - 1)
+
+
 def _welch(arr: np.ndarray, fs: float, nperseg: int | None, noverlap: int | None,
            window: str | tuple, detrend: str | bool, onesided: bool
            ) -> tuple[FloatArray, FloatArray]:
     n = arr.shape[0]
-    if nperseg is None:
-        nperseg, default_overlap = welch_segments(fs, n)
-    else:
-        nperseg = check_int(nperseg, 'nperseg', 2, n)
-        default_overlap = nperseg // 2
-    if noverlap is None:
-        noverlap = default_overlap
-    else:
-        noverlap = check_int(noverlap, 'noverlap', 0, nperseg - 1)
+    nperseg, noverlap = _segments(n, nperseg, noverlap, welch_segments(fs, n)[0], 2)
     return signal.welch(arr, fs=fs, window=window, nperseg=nperseg, noverlap=noverlap,
                         detrend=detrend, return_onesided=onesided, scaling='density',
                         axis=0, average='mean')
@@ -172,21 +159,11 @@ def spectrogram(x: ArrayLike, fs: float, *, nperseg: int | None = None,
     fs = check_fs(fs)
     arr = check_signal(x, min_samples=MIN_PSD_SAMPLES)
     n = arr.shape[0]
-    if nperseg is None:
-        nperseg = min(n, round(SPECTROGRAM_SEGMENT_S * fs))
-    else:
-        nperseg = check_int(nperseg, 'nperseg', 2, n)
-    if noverlap is None:
-        noverlap = (3 * nperseg) // 4
-    else:
-        noverlap = check_int(noverlap, 'noverlap', 0, nperseg - 1)
+    nperseg, noverlap = _segments(n, nperseg, noverlap,
+                                  min(n, round(SPECTROGRAM_SEGMENT_S * fs)), 3)
     return signal.spectrogram(arr.T, fs=fs, window=window, nperseg=nperseg,
                               noverlap=noverlap, detrend=detrend, return_onesided=True,
                               scaling='density', axis=-1, mode='psd')
-
-
-def _bin_widths(f: FloatArray) -> FloatArray:
-    return np.gradient(f) if f.size > 1 else np.ones_like(f)
 
 
 def find_peaks_spectrum(f: ArrayLike, P: ArrayLike, n: int = 5,
@@ -235,11 +212,6 @@ def find_peaks_spectrum(f: ArrayLike, P: ArrayLike, n: int = 5,
                 pi = math.exp(b - 0.25 * (a - c) * d)
         out.append((fi, pi))
     return out
-
-
-def _default_half_width(f: FloatArray, f_sync: float) -> float:
-    df = float(np.median(np.diff(f)))
-    return max(3.0 * df, 0.1 * f_sync)
 
 
 def synchronous_ratio(f: ArrayLike, P: ArrayLike, f_sync: float, *,
@@ -292,13 +264,16 @@ def _band_shares(f: ArrayLike, P: ArrayLike, centres: list[float],
     if not (math.isfinite(f_sync) and floor < f_sync <= f_a[-1]):
         raise AnalysisError(f'f_sync must be floor < f_sync <= {f_a[-1]:g} Hz '
                             f'(floor={floor:g} Hz), got {f_sync!r}')
-    hw = _default_half_width(f_a, f_sync) if half_width is None else float(half_width)
+    if half_width is None:
+        hw = max(3.0 * float(np.median(np.diff(f_a))), 0.1 * f_sync)
+    else:
+        hw = float(half_width)
     if not (math.isfinite(hw) and hw > 0):
         raise AnalysisError(f'half_width must be > 0 Hz, got {half_width!r}')
     if len(centres) > 1 and hw >= f_sync / 2:
         raise AnalysisError(f'half_width must be < f_sync/2 = {f_sync / 2:g} Hz so that '
                             f'harmonic bands do not overlap, got {hw:g} Hz')
-    w = _bin_widths(f_a)
+    w = np.gradient(f_a)                 # check_spectrum: at least two bins
     wp = w.reshape(-1, *([1] * (p_a.ndim - 1))) * p_a
     total = wp[f_a > floor].sum(axis=0)
     with np.errstate(invalid='ignore', divide='ignore'):

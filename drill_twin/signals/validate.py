@@ -1,9 +1,6 @@
-"""Argument checks shared by the signal-processing modules.
-
-Each check returns the value coerced (float, int or a float64 array) or raises
-:class:`~drill_twin.errors.AnalysisError` with a message that names the value and what is
-allowed.
-"""
+"""Argument checks of the signal-processing modules: each returns the value coerced (float,
+int or float64 array) or raises :class:`~drill_twin.errors.AnalysisError` naming the value
+and what is allowed."""
 from __future__ import annotations
 
 import math
@@ -13,9 +10,6 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from drill_twin.errors import AnalysisError
-
-__all__ = ['MAX_ORDER', 'check_corner', 'check_fs', 'check_int', 'check_order',
-           'check_signal', 'check_spectrum']
 
 #: Highest Butterworth order accepted.
 MAX_ORDER = 10
@@ -39,9 +33,8 @@ def check_order(order: int) -> int:
     try:
         n = operator.index(order)
     except TypeError:
-        raise AnalysisError(
-            f'order must be an integer in 1..{MAX_ORDER}, got {order!r}') from None
-    if isinstance(order, bool) or not 1 <= n <= MAX_ORDER:
+        n = None
+    if n is None or isinstance(order, bool) or not 1 <= n <= MAX_ORDER:
         raise AnalysisError(f'order must be an integer in 1..{MAX_ORDER}, got {order!r}')
     return n
 

@@ -1,15 +1,9 @@
 """Offline simulation of the virtual rig, written as contract messages (no ROS needed).
 
-:func:`run_simulation` advances the model in blocks and hands every message to a sink
-(``sink.write(topic, msg_dict, log_time_ns, publish_time_ns)``), normally an
-:class:`~drill_twin.recording.writer.McapRecorder`. Message dicts follow the ROS 2 field
-names of the standard types, so the recorder CDR-encodes them exactly as a live node's
-messages would be.
-
-Topics and rates: the DAQ topics (``/rig/accel``, ``/rig/torque``, ``/rig/truth``) and the
-model forces (``/twin/mud_force``, ``/twin/contact_force``) at the DAQ rate;
-``/drive/state`` at ``drive_rate``; ``/drive/command`` whenever the profile commands a
-new speed (each step; every 0.1 s during a ramp).
+:func:`run_simulation` hands every message (a dict with the ROS 2 field names, encoded as a
+live node's) to a sink such as :class:`~drill_twin.recording.writer.McapRecorder`: the
+DAQ topics and model forces at the DAQ rate, ``/drive/state`` at ``drive_rate``,
+``/drive/command`` whenever the profile commands a new speed.
 """
 from __future__ import annotations
 
@@ -163,6 +157,3 @@ def _emit_block(put, out: Outputs, a: np.ndarray, tq: np.ndarray, t_ns: np.ndarr
 def default_start_ns() -> int:
     """Fixed start stamp for reproducible files: 2018-12-28T00:00:00Z (the paper's date)."""
     return 1545955200 * NS_PER_S
-
-
-__all__ = ['run_simulation', 'SimulationResult', 'SIM_TOPICS', 'default_start_ns']

@@ -1,11 +1,9 @@
 """Parametric studies: run the model over a grid of parameter keys and tabulate the response.
 
-A case (a set of configuration overrides; grid key ``speed_rpm`` sets ``drive.speed`` in
-rpm) is simulated from rest for ``duration`` s, the first ``transient`` s are dropped, and
-one row of :data:`COLUMNS` is computed with the shared metrics
-(:mod:`drill_twin.signals.metrics`). Rows are keyed by a hash of every input, so a re-run
-reuses them. Cases run serially or on Dask (local cluster or a scheduler address); the
-model is deterministic, so both give identical rows.
+A case (configuration overrides; ``speed_rpm`` sets ``drive.speed`` in rpm) is simulated
+from rest for ``duration`` s; after the first ``transient`` s one row of :data:`COLUMNS` is
+computed with the shared metrics. Rows are keyed by a hash of every input, so a re-run
+reuses them. Cases run serially or on Dask; the model is deterministic, so both agree.
 """
 from __future__ import annotations
 
@@ -160,8 +158,7 @@ def _run_one(base: dict[str, Any], case: dict[str, Any],
              settings: SweepSettings) -> dict[str, Any]:
     """Worker entry point (picklable arguments only)."""
     cfg = case_config(Config.from_mapping(base), case)
-    row = run_case(cfg, settings)
-    return {**{k: v for k, v in case.items()}, **row}
+    return {**case, **run_case(cfg, settings)}
 
 
 def _run_batch(base: dict[str, Any], cases: list[dict[str, Any]],
@@ -170,7 +167,6 @@ def _run_batch(base: dict[str, Any], cases: list[dict[str, Any]],
     return [_run_one(base, c, settings) for c in cases]
 
 
-# -- table I/O -------------------------------------------------------------------------------
 def _fmt(v: Any) -> str:
     if isinstance(v, (bool, np.bool_)):
         return 'true' if v else 'false'
@@ -186,10 +182,7 @@ def read_table(path: Path) -> list[dict[str, Any]]:
     if not path.exists():
         return []
     with open(path, newline='') as f:
-        rows = []
-        for raw in csv.DictReader(f):
-            rows.append({k: _parse_cell(v) for k, v in raw.items()})
-        return rows
+        return [{k: _parse_cell(v) for k, v in raw.items()} for raw in csv.DictReader(f)]
 
 
 def _parse_cell(text: str) -> Any:
@@ -227,7 +220,6 @@ class TableWriter:
         self._f.close()
 
 
-# -- running ----------------------------------------------------------------------------------
 def run_sweep(base: Config, grid_keys: Sequence[str], cases: Iterable[dict[str, Any]],
               settings: SweepSettings, out: Path, *, mode: str = 'dask',
               workers: int | None = None, scheduler: str | None = None,
@@ -249,23 +241,17 @@ def run_sweep(base: Config, grid_keys: Sequence[str], cases: Iterable[dict[str, 
         progress(finished, len(cases))
     try:
         if mode == 'serial' or not todo:
-            for i in todo:
-                row = _run_one(base_map, cases[i], settings)
-                writer.write(row)
-                done[row['case_id']] = row
-                finished += 1
-                if progress:
-                    progress(finished, len(cases))
+            rows = (_run_one(base_map, cases[i], settings) for i in todo)
         elif mode == 'dask':
-            for row in _dask_map(base_map, [cases[i] for i in todo], settings, workers,
-                                 scheduler):
-                writer.write(row)
-                done[row['case_id']] = row
-                finished += 1
-                if progress:
-                    progress(finished, len(cases))
+            rows = _dask_map(base_map, [cases[i] for i in todo], settings, workers, scheduler)
         else:
             raise ConfigError(f'sweep mode {mode!r} is invalid: serial or dask')
+        for row in rows:
+            writer.write(row)
+            done[row['case_id']] = row
+            finished += 1
+            if progress:
+                progress(finished, len(cases))
     finally:
         writer.close()
     return [done[cid] for cid in ids]

@@ -49,22 +49,20 @@ def plot_sweep(rows: Sequence[dict[str, Any]], keys: Sequence[str], out_dir: Pat
     ax[0].legend(fontsize=7)
     save(fig, 'response_vs_speed.png')
 
-    # mud-force RMS vs speed
-    fig = new_figure(6, 4)
-    ax = fig.subplots()
-    for g, rs in groups.items():
-        ax.plot([r['speed_rpm'] for r in rs], [r['mud_force_rms_n'] for r in rs], 'o-',
-                label=_label(g))
+    def vs_speed(key: str, style: str) -> tuple[Any, Any]:
+        fig = new_figure(6, 4)
+        ax = fig.subplots()
+        for g, rs in groups.items():
+            ax.plot([r['speed_rpm'] for r in rs], [r[key] for r in rs], style, label=_label(g))
+        return fig, ax
+
+    fig, ax = vs_speed('mud_force_rms_n', 'o-')
     ax.set(xlabel='drive speed (rpm)', ylabel='mud force RMS (N)', yscale='symlog')
     ax.legend(fontsize=7)
     save(fig, 'mud_force_vs_speed.png')
 
-    # whirl frequency vs speed, with the 1x line and the rolling line R*Omega/delta
-    fig = new_figure(6, 4)
-    ax = fig.subplots()
-    for g, rs in groups.items():
-        ax.plot([r['speed_rpm'] for r in rs], [r['whirl_frequency_hz'] for r in rs], 'o',
-                label=_label(g))
+    # whirl frequency vs speed, with the 1x line
+    fig, ax = vs_speed('whirl_frequency_hz', 'o')
     s_all = np.array(sorted({r['speed_rpm'] for r in rows}))
     if s_all.size:
         ax.plot(s_all, s_all / 60, 'k--', lw=0.8, label='1x (synchronous)')
@@ -74,7 +72,7 @@ def plot_sweep(rows: Sequence[dict[str, Any]], keys: Sequence[str], out_dir: Pat
     save(fig, 'whirl_frequency_vs_speed.png')
 
     # contact / stability map over two grid keys
-    mk = list(map_keys or [k for k in keys][:2])
+    mk = list(map_keys or list(keys)[:2])
     if len(mk) == 2:
         a_vals = sorted({r[mk[0]] for r in rows}, key=_sort_key)
         b_vals = sorted({r[mk[1]] for r in rows}, key=_sort_key)
@@ -82,8 +80,7 @@ def plot_sweep(rows: Sequence[dict[str, Any]], keys: Sequence[str], out_dir: Pat
         unstable = np.zeros_like(grid, dtype=bool)
         for r in rows:
             i, j = b_vals.index(r[mk[1]]), a_vals.index(r[mk[0]])
-            grid[i, j] = r['contact_fraction'] if grid[i, j] != grid[i, j] else \
-                max(grid[i, j], r['contact_fraction'])
+            grid[i, j] = np.fmax(grid[i, j], r['contact_fraction'])
             unstable[i, j] |= not bool(r['linear_stable'])
         fig = new_figure(7, 4)
         ax = fig.subplots()
