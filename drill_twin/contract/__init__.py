@@ -1,14 +1,10 @@
-"""The public interface contract (``docs/design.md``, the interface contract) as one table.
+"""The public interface contract (``docs/design.md``) as one table, :data:`CONTRACT`.
 
-:data:`CONTRACT` holds, for every contract topic, its message type, meaning, frame and the
-column map: which message field carries which named column, in which SI unit, and which
-model output (:class:`~drill_twin.model.rotor.Outputs` attribute) feeds it when the model
-writes it. Writers encode from it (:mod:`drill_twin.contract.messages` offline,
-:mod:`drill_twin.nodes.messages` live) and readers name their columns from it, so adding a
-sensor topic is one entry here plus its producer and consumers. Field paths are dotted
-(``linear_acceleration.x``); a JointState field is indexed by joint name
-(``position[rotor_x]``). Units, time and QoS live in the submodules ``units``, ``stamps``
-and ``qos``; the ``/rig/samples`` block layout in ``samples``.
+Per topic: message type, meaning, frame and the column map (message field -> named column,
+SI unit, and the model output that feeds it). Writers encode from it and readers name their
+columns from it. Field paths are dotted (``linear_acceleration.x``); a JointState field is
+indexed by joint name (``position[rotor_x]``). Units, time, QoS and the ``/rig/samples``
+block are in the submodules ``units``, ``stamps``, ``qos`` and ``samples``.
 """
 from __future__ import annotations
 

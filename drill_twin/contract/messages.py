@@ -1,10 +1,8 @@
 """Offline encoding of contract messages: rows of column values -> message dicts.
 
-The dicts use the ROS 2 field names of the standard types, as the MCAP writer
-(:class:`~drill_twin.recording.writer.McapRecorder`) CDR-encodes them; fields left out take
-their defaults (0, empty). :data:`TEMPLATES` holds each type's constant fields (the Imu
-covariance convention); the live nodes fill rclpy messages from the same templates
-(:mod:`drill_twin.nodes.messages`).
+The dicts use the ROS 2 field names, as the MCAP writer CDR-encodes them (fields left out
+take their defaults). :data:`TEMPLATES` holds each type's constant fields; the live nodes
+fill rclpy messages from the same templates (:mod:`drill_twin.nodes.messages`).
 """
 from __future__ import annotations
 

@@ -15,16 +15,11 @@ from typing import Callable, NamedTuple, Optional
 
 from drill_twin.errors import RecordingError
 
-__all__ = ['FieldDef', 'SEPARATOR', 'full_text', 'message_fields', 'msg_text',
-           'normalize_type_name', 'schema_text', 'type_hash', 'type_names']
-
 #: The delimiter line rosbag2 places before each dependency (exactly 80 '=' characters).
 SEPARATOR = '=' * 80
 
-# RIHS01 type-description hashes, copied from the Jazzy ``share/<pkg>/msg/<Type>.json`` files
-# (``type_hashes[0].hash_string``). rosbag2 stores them as channel metadata
-# ``topic_type_hash``; a test checks them against the installed files and against rosbags'
-# independent ``Typestore.hash_rihs01``.
+# RIHS01 type-description hashes (channel metadata ``topic_type_hash``), copied from the
+# Jazzy ``share/<pkg>/msg/<Type>.json`` files (``type_hashes[0].hash_string``).
 _TYPE_HASHES = {
     'builtin_interfaces/msg/Duration':
         'RIHS01_e8d009f659816f758b75334ee1a9ca5b5c0b859843261f14c7f937349599d93b',
@@ -97,13 +92,11 @@ def normalize_type_name(type_name: str) -> str:
     """
     match = _NAME_RE.match(type_name) if isinstance(type_name, str) else None
     if match is None:
-        msg = f"message type {type_name!r} is not of the form 'pkg/msg/Type'"
-        raise RecordingError(msg)
+        raise RecordingError(f"message type {type_name!r} is not of the form 'pkg/msg/Type'")
     full = f'{match.group(1)}/msg/{match.group(2)}'
     if full not in _TYPE_HASHES:
-        msg = (f'message type {type_name!r} has no embedded definition; supported types: '
-               f"{', '.join(type_names())}")
-        raise RecordingError(msg)
+        raise RecordingError(f'message type {type_name!r} has no embedded definition; '
+                             f"supported types: {', '.join(type_names())}")
     return full
 
 
@@ -119,29 +112,18 @@ def msg_text(type_name: str) -> str:
 
 def _dependencies(text: str, package: str) -> list[str]:
     """Return the sorted ``pkg/Type`` names of the non-primitive field types in ``text``."""
-    deps = set()
-    for match in _FIELD_TYPE_RE.finditer(text):
-        field_type = match.group(1)
-        if field_type in _PRIMITIVES:
-            continue
-        deps.add(field_type if '/' in field_type else f'{package}/{field_type}')
-    return sorted(deps)
+    return sorted({t if '/' in t else f'{package}/{t}'
+                   for t in _FIELD_TYPE_RE.findall(text) if t not in _PRIMITIVES})
 
 
 @functools.lru_cache(maxsize=None)
 def schema_text(type_name: str) -> str:
-    """Return the complete ``ros2msg`` schema text for ``type_name``, as rosbag2 writes it.
+    """Return the complete ``ros2msg`` schema text of an embedded type, as rosbag2 writes it.
 
     Parameters
     ----------
     type_name : str
         ``pkg/msg/Type`` (or ``pkg/Type``), one of :func:`type_names`.
-
-    Returns
-    -------
-    str
-        The root definition followed by each transitive dependency once, each preceded by
-        a newline, a line of 80 ``=`` and a ``MSG: pkg/Type`` line.
     """
     return full_text(normalize_type_name(type_name), msg_text)
 
@@ -149,9 +131,8 @@ def schema_text(type_name: str) -> str:
 def full_text(type_name: str, lookup: Callable[[str], Optional[str]]) -> Optional[str]:
     """The ``ros2msg`` schema text of ``type_name`` built from the ``.msg`` texts of ``lookup``.
 
-    The layout of :func:`schema_text`, for any source of definitions: the live recorder
-    passes the installed ``share/<pkg>/msg`` files for types that are not embedded, so its
-    schemas follow the same dependency rule as the embedded ones.
+    The layout of :func:`schema_text` for any source of definitions (the live recorder's
+    installed ``share/<pkg>/msg`` files for types that are not embedded).
 
     Parameters
     ----------
@@ -169,8 +150,7 @@ def full_text(type_name: str, lookup: Callable[[str], Optional[str]]) -> Optiona
 
     def append_recursive(name: str, depth: int) -> Optional[str]:
         if depth <= 0:
-            msg = f'message definition of {type_name} nests too deeply'
-            raise RecordingError(msg)
+            raise RecordingError(f'message definition of {type_name} nests too deeply')
         text = lookup(name if name.count('/') == 2 else name.replace('/', '/msg/', 1))
         if text is None:
             return None
@@ -226,8 +206,7 @@ def message_fields(type_name: str) -> tuple[FieldDef, ...]:
             continue  # blank, comment or constant ('byte OK=0', 'int32 X = 1')
         match = _ARRAY_RE.match(tokens[0])
         if match is None:
-            msg = f'cannot parse field line {line!r} of {full}'
-            raise RecordingError(msg)
+            raise RecordingError(f'cannot parse field line {line!r} of {full}')
         base, _bounded, size = match.groups()
         is_array = '[' in tokens[0]
         base = base.split('<=')[0]

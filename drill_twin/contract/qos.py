@@ -1,10 +1,8 @@
-"""Offered QoS as rosbag2 stores it: the ``offered_qos_profiles`` channel metadata.
+"""Offered QoS as rosbag2 Jazzy stores it: the ``offered_qos_profiles`` channel metadata.
 
-One ROS-free description of a QoS profile (:class:`QosOffer`), written to and read
-from the YAML string that rosbag2 Jazzy keeps per channel (bag metadata version 9:
-a YAML sequence of profiles, policies as lower-case strings, unset durations as
-``RMW_DURATION_INFINITE``). The conversion to and from ``rclpy.qos.QoSProfile`` lives
-with the nodes (:mod:`drill_twin.nodes.qos`).
+:class:`QosOffer` is a ROS-free QoS profile, written to and read from that YAML string
+(a sequence of profiles, policies as lower-case strings, unset durations as
+``RMW_DURATION_INFINITE``); :mod:`drill_twin.nodes.qos` converts it to rclpy's QoSProfile.
 """
 from __future__ import annotations
 

@@ -20,8 +20,7 @@ def split_ns(t_ns: int) -> tuple[int, int]:
     >>> split_ns(1_500_000_000), split_ns(-1)
     ((1, 500000000), (-1, 999999999))
     """
-    sec, nsec = divmod(int(t_ns), NS_PER_S)
-    return sec, nsec
+    return divmod(int(t_ns), NS_PER_S)
 
 
 def join_ns(sec: int, nanosec: int) -> int:

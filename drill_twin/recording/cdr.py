@@ -19,8 +19,6 @@ from drill_twin.contract import msgdefs
 from drill_twin.contract.stamps import join_ns
 from drill_twin.errors import RecordingError
 
-__all__ = ['Layout', 'encoder', 'has_header', 'header_stamp_ns', 'layout']
-
 
 def encoder(type_name: str) -> Callable[[Any], bytes]:
     """CDR encoder of an embedded type: ``msg`` (dict or object) -> payload bytes."""

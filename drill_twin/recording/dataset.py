@@ -17,16 +17,13 @@ import warnings
 import numpy as np
 from numpy.typing import NDArray
 
-from drill_twin.contract import JOINT_COLUMNS, TOPICS
+from drill_twin.contract import TOPICS
 from drill_twin.contract.stamps import seconds_to_ns
 from drill_twin.errors import AnalysisError
 from drill_twin.recording.extract import DatasetWarning, read_decoded, read_raw
 from drill_twin.recording.format import PathLike
 from drill_twin.recording.reader import resolve_recording
 from drill_twin.recording.summary import summary
-
-__all__ = ['DatasetWarning', 'Recording', 'Stream', 'load_recording', 'JOINT_COLUMNS',
-           'GAP_FACTOR', 'JITTER_LIMIT', 'EXPECTED_TOPICS']
 
 #: An interval longer than this many median intervals is a gap (a lost sample or more).
 GAP_FACTOR = 1.5
@@ -42,8 +39,6 @@ EXPECTED_TOPICS = ('/drive/state', '/rig/accel', '/rig/torque')
 
 FloatArray = NDArray[np.float64]
 
-
-# --------------------------------------------------------------------------- streams
 
 @dataclass
 class Stream:
@@ -125,10 +120,9 @@ class Stream:
                 ) -> tuple[NDArray[np.int64], dict[str, FloatArray]]:
         """Columns on a uniform time grid at :attr:`rate_hz`.
 
-        A regular stream is returned as it is (no copy). An irregular one is linearly
-        interpolated onto ``t_ns[0] + k / rate_hz``, spanning the same interval; across a
-        gap this draws a straight line, so gaps should be short compared with the
-        periods of interest (``n_gaps`` and ``max_gap_s`` say how they are).
+        A regular stream is returned as it is (no copy); an irregular one is linearly
+        interpolated onto ``t_ns[0] + k / rate_hz`` over the same interval (a straight line
+        across a gap: ``n_gaps`` and ``max_gap_s`` say how long they are).
 
         Parameters
         ----------
@@ -231,8 +225,6 @@ class Recording:
                 'topics': {t: s.describe() for t, s in self.streams.items()}}
 
 
-# --------------------------------------------------------------------------- loading
-
 def _check_window(start_s: Optional[float], end_s: Optional[float]) -> None:
     for name, value in (('start_s', start_s), ('end_s', end_s)):
         if value is None:
@@ -270,12 +262,9 @@ def _order(t: NDArray[np.int64], cols: dict[str, FloatArray]
         idx = np.argsort(t, kind='stable')
         t = t[idx]
         cols = {k: v[idx] for k, v in cols.items()}
-    dup = np.zeros(t.size, dtype=bool)
-    if t.size > 1:
-        dup[1:] = np.diff(t) == 0
-    n_dup = int(dup.sum())
+    keep = np.concatenate(([True], np.diff(t) != 0))
+    n_dup = int(t.size - keep.sum())
     if n_dup:
-        keep = ~dup
         t = t[keep]
         cols = {k: v[keep] for k, v in cols.items()}
     return t, cols, reordered, n_dup
@@ -302,10 +291,8 @@ def load_recording(path: PathLike, start_s: Optional[float] = None,
     topics : iterable of str, optional
         Topics to load (default: every contract topic, ``contract.TOPICS``).
     fast : bool, optional
-        Read Imu, WrenchStamped, JointState and Float64 messages straight from their CDR
-        bytes (:func:`~drill_twin.recording.reader.iter_raw`, ~2x faster than decoding; a
-        topic whose layout changes, or is not little-endian plain CDR, falls back to the
-        decoder). False decodes every message with ``mcap_ros2`` (for cross-checks).
+        Slice messages straight from their CDR bytes where the layout allows (else they
+        are decoded); False decodes every message with ``mcap_ros2`` (for cross-checks).
 
     Returns
     -------
@@ -323,8 +310,7 @@ def load_recording(path: PathLike, start_s: Optional[float] = None,
     DatasetWarning
         Missing contract topics, irregular or gappy streams, disagreeing clocks.
     RecordingWarning
-        (From :mod:`~drill_twin.recording.reader`) the file is unfinished or damaged and was
-        read in part.
+        The file is unfinished or damaged and was read in part.
 
     Notes
     -----
@@ -357,12 +343,7 @@ def load_recording(path: PathLike, start_s: Optional[float] = None,
         start_ns = None if start_s is None else t_first + seconds_to_ns(w0)
         # end is exclusive in iter_messages: keep the last message of the recording
         end_ns = None if end_s is None or end_s > duration_s else t_first + seconds_to_ns(w1)
-        if fast:
-            collectors = read_raw(files, wanted, start_ns, end_ns)
-        else:
-            collectors = {}
-            for f in files:
-                read_decoded(f, wanted, start_ns, end_ns, collectors)
+        collectors = (read_raw if fast else read_decoded)(files, wanted, start_ns, end_ns)
     for w in caught:
         text = str(w.message)
         if text not in log:

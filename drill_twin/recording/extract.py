@@ -22,9 +22,6 @@ from drill_twin.errors import AnalysisError
 from drill_twin.recording import cdr
 from drill_twin.recording.reader import iter_messages, iter_raw
 
-__all__ = ['DatasetWarning', 'DecodedCollector', 'JOINT_FIELDS', 'RawCollector', 'column_fields',
-           'read_decoded', 'read_raw']
-
 FloatArray = NDArray[np.float64]
 
 _JOINT_STATE = 'sensor_msgs/msg/JointState'
@@ -203,28 +200,31 @@ class RawCollector:
                    for off, ref in lay.counts)
 
 
-def read_decoded(path: str, wanted: list[str], start_ns: Optional[int],
-                 end_ns: Optional[int], collectors: dict[str, Any]) -> None:
-    """Decode the wanted topics of one MCAP file into ``collectors`` (topic -> collector)."""
-    skipped: set[str] = set()
-    for topic, type_name, log_ns, _, msg in iter_messages(path, topics=wanted,
-                                                          start_ns=start_ns, end_ns=end_ns):
-        col = collectors.get(topic)
-        if col is None:
-            if topic in skipped:
-                continue
-            col = DecodedCollector(topic, type_name)
-            if col.extract is None:
-                skipped.add(topic)
-                warnings.warn(DatasetWarning(f'{topic}: type {type_name} is not one the '
-                                             'loader reads; skipped'), stacklevel=2)
-                continue
-            collectors[topic] = col
-        try:
-            col.add(msg, log_ns)
-        except AttributeError as exc:
-            raise AnalysisError(f'{path}: a {type_name} message on {topic} lacks a field '
-                                f'({exc})') from None
+def read_decoded(files: list[str], wanted: list[str], start_ns: Optional[int],
+                 end_ns: Optional[int], collectors: Optional[dict[str, Any]] = None
+                 ) -> dict[str, Any]:
+    """Decode the wanted topics into ``collectors`` (topic -> collector), which it returns."""
+    collectors = {} if collectors is None else collectors
+    for path in files:
+        skipped: set[str] = set()
+        for topic, type_name, log_ns, _, msg in iter_messages(path, wanted, start_ns, end_ns):
+            col = collectors.get(topic)
+            if col is None:
+                if topic in skipped:
+                    continue
+                col = DecodedCollector(topic, type_name)
+                if col.extract is None:
+                    skipped.add(topic)
+                    warnings.warn(DatasetWarning(f'{topic}: type {type_name} is not one the '
+                                                 'loader reads; skipped'), stacklevel=2)
+                    continue
+                collectors[topic] = col
+            try:
+                col.add(msg, log_ns)
+            except AttributeError as exc:
+                raise AnalysisError(f'{path}: a {type_name} message on {topic} lacks a '
+                                    f'field ({exc})') from None
+    return collectors
 
 
 def read_raw(files: list[str], wanted: list[str], start_ns: Optional[int],
@@ -240,7 +240,4 @@ def read_raw(files: list[str], wanted: list[str], start_ns: Optional[int],
                 rc.add(data, log_ns)
     collectors: dict[str, Any] = {t: rc for t, rc in raws.items() if rc.ok and rc.counts_ok()}
     slow = [t for t in raws if t not in collectors]
-    if slow:
-        for f in files:
-            read_decoded(f, slow, start_ns, end_ns, collectors)
-    return collectors
+    return read_decoded(files, slow, start_ns, end_ns, collectors) if slow else collectors

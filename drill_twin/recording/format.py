@@ -5,9 +5,6 @@ import os
 from typing import Union
 import warnings
 
-__all__ = ['FOOTER_LEN', 'MAGIC', 'MSG_OVERHEAD', 'PathLike', 'ROSBAG2_METADATA_VERSION',
-           'RecordingWarning', 'warn_partial']
-
 PathLike = Union[str, 'os.PathLike[str]']
 #: The MCAP magic bytes that open and close a file.
 MAGIC = b'\x89MCAP0\r\n'

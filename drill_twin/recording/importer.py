@@ -1,20 +1,10 @@
 """Import DAQ time series (CSV, MATLAB .mat) into contract MCAP recordings.
 
-A mapping (YAML) says where time comes from and which column (CSV) or variable (MAT)
-feeds which topic field, with its unit::
-
-    time: {column: t, unit: s}          # or: time: {rate: 1000.0}  (Hz, first sample at 0)
-    start_time: 2019-03-01T10:00:00Z    # optional stamp of t = 0 (default: the epoch)
-    topics:
-      /rig/accel:   {x: {column: ax, unit: g}, y: {column: ay, unit: g}, frame_id: stator}
-      /rig/torque:  {z: {column: torque, unit: N*mm}}
-      /drive/state: {velocity: {column: speed, unit: rpm}}        # angle integrated if absent
-      /rig/truth:   {x: {column: dx, unit: mm}, y: {column: dy, unit: mm}}
-
-Each field feeds one contract column (:data:`FIELDS`) and takes ``unit`` (one of
-``contract.units.INPUT_UNITS`` for the column's quantity) and optionally ``scale`` (a
-calibration factor applied before the unit conversion, e.g. V -> g). Errors name the
-mapping entry, the column and what was expected.
+A YAML mapping (example: ``examples/daq_mapping.yaml``) gives the time (``time: {column:
+t, unit: s}`` or ``{rate: HZ}``, optional ``start_time``) and, per topic, which column or
+variable feeds which field (:data:`FIELDS`), with its ``unit`` (``contract.units.INPUT_UNITS``)
+and optional calibration ``scale``. Errors name the mapping entry, the column and what was
+expected.
 """
 from __future__ import annotations
 

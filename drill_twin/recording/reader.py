@@ -25,8 +25,6 @@ import yaml
 from drill_twin.errors import RecordingError
 from drill_twin.recording.format import FOOTER_LEN, MAGIC, PathLike, warn_partial
 
-__all__ = ['Source', 'iter_messages', 'iter_raw', 'records', 'resolve_recording', 'scan']
-
 
 class Source:
     """An opened, profile-checked MCAP file and its summary (None if unfinished/damaged)."""
@@ -74,12 +72,8 @@ class Source:
         self.data_start = 17 + length
 
     def _read_summary(self):
-        """Return mcap's Summary if the footer and summary are sound, else None.
-
-        A file that has the closing magic but an unusable footer or summary gets a
-        :attr:`damage` reason (the linear read then warns); a file without one (unfinished
-        or truncated) does not: the linear scan says where it ends.
-        """
+        """mcap's Summary if footer and summary are sound; else None (and a :attr:`damage`
+        reason if the file has its closing magic)."""
         if self.size < self.data_start + FOOTER_LEN + 8:
             return None
         self.file.seek(self.size - FOOTER_LEN - 8)

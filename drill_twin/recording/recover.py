@@ -8,8 +8,6 @@ from drill_twin.recording.format import PathLike
 from drill_twin.recording.reader import records, Source
 from drill_twin.recording.writer import McapRecorder
 
-__all__ = ['recover']
-
 
 def recover(path_in: PathLike, path_out: PathLike, *, overwrite: bool = False,
             compression: str = 'zstd') -> int:

@@ -1,12 +1,9 @@
 """Replay of recordings in wall time (ROS-free: the node supplies the publish callbacks).
 
-:class:`Replayer` reads a recording (our MCAP, a rosbag2 MCAP or a bag directory) without
-decoding it and calls ``publish(topic, type_name, cdr_bytes)`` for each message when it is
-due: at ``wall0 + (t - t_first) / rate``, where ``t`` is the message's log time or its
-``header.stamp`` (``timing='stamp'``; messages without a header keep their log time).
-Late messages go out at once (never dropped); pauses shift the schedule. With a clock
-callback, the recording time is also announced every ``clock_period`` s of wall time (what
-``/clock`` carries for nodes with ``use_sim_time``).
+:class:`Replayer` calls ``publish(topic, type_name, cdr_bytes)`` for each message of a
+recording when it is due, ``wall0 + (t - t_first) / rate`` (``t``: log time, or the header
+stamp with ``timing='stamp'``), and optionally ``clock(t_ns)`` every ``clock_period`` s.
+Late messages go out at once (never dropped); pauses shift the schedule.
 """
 from __future__ import annotations
 
@@ -158,7 +155,6 @@ class Replayer:
         self._t0 = self.window_start
         self.position_ns = self.window_start
 
-    # -- control (thread-safe) -------------------------------------------------------------
     def _wanted(self, topic: str) -> bool:
         o = self.options
         return (o.topics is None or topic in o.topics) and topic not in o.exclude
@@ -195,7 +191,6 @@ class Replayer:
         span = max(1, min(self.window_end, self.end_ns + 1) - self.window_start)
         return min(1.0, max(0.0, (self.position_ns - self.window_start) / span))
 
-    # -- the schedule -----------------------------------------------------------------------
     def _wall_due(self, t_ns: int) -> float:
         return self._wall0 + (t_ns - self._t0) * 1e-9 / self.options.rate
 
@@ -211,21 +206,19 @@ class Replayer:
                     self._cv.wait(0.1)
                 if self._stop:
                     return False
-                due_now = due  # pauses moved _wall0; callers recompute due per message
             now = time.monotonic()
             if self._clock is not None and now >= self._next_tick:
                 self._clock(self._recording_time(now))
                 self.stats.clock_ticks += 1
                 self._next_tick = now + period
-            if now >= due_now:
+            if now >= due:
                 return True
-            target = min(due_now, self._next_tick) if self._clock is not None else due_now
+            target = min(due, self._next_tick) if self._clock is not None else due
             with self._cv:
                 self._cv.wait(max(0.0, target - time.monotonic()))
 
     def _messages(self):
-        """The window's messages, read ahead in a thread so chunk decompression (~30 ms
-        per 1 MiB chunk) never delays a due message."""
+        """The window's messages, read ahead in a thread so decompression never delays one."""
         q: queue.Queue = queue.Queue(maxsize=50_000)
         done = object()
         failure: list[BaseException] = []
@@ -262,9 +255,7 @@ class Replayer:
             raise failure[0]
 
     def _read(self):
-        """Messages in schedule order. By log time: as the index returns them. By stamp:
-        through a heap that holds ``REORDER_NS`` of recording time, so stamps that lag
-        their log time by less than that come out in stamp order."""
+        """Messages in schedule order; by stamp through a heap holding ``REORDER_NS``."""
         topics = [t for t in self._all_topics() if self._wanted(t)]
         stamp = self.options.timing == 'stamp'
         heap: list = []
@@ -312,7 +303,7 @@ class Replayer:
                     name = self.out_name(topic)
                     self._publish(name, type_name, data)
                     now = time.monotonic()
-                    if self.stats.first_publish != self.stats.first_publish:
+                    if math.isnan(self.stats.first_publish):
                         self.stats.first_publish = now
                     self.stats.last_publish = now
                     self.stats.lateness_ns.append(int((now - due) * 1e9))

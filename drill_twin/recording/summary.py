@@ -12,8 +12,6 @@ from drill_twin.errors import RecordingError
 from drill_twin.recording.format import PathLike
 from drill_twin.recording.reader import scan, Source
 
-__all__ = ['summary']
-
 
 def _rate(count: int, first: Optional[int], last: Optional[int]) -> Optional[float]:
     if count < 2 or first is None or last is None or last <= first:
@@ -41,9 +39,8 @@ def summary(path: PathLike) -> dict:
         which are scanned with a :class:`~drill_twin.recording.format.RecordingWarning`),
         ``message_count``, ``start_ns``, ``end_ns``, ``duration_ns``, ``duration_s``,
         ``chunk_count``, ``compression`` (chunk compressions used) and ``topics``: per
-        topic ``type``,
-        ``count``, ``start_ns``, ``end_ns``, ``rate_hz`` (mean rate, (n - 1) / span, in Hz;
-        None below two messages) and ``offered_qos_profiles`` (YAML string).
+        topic ``type``, ``count``, ``start_ns``, ``end_ns``, ``rate_hz`` (mean rate,
+        (n - 1) / span, in Hz; None below two messages) and ``offered_qos_profiles`` (YAML).
     """
     src = Source(path)
     try:

@@ -24,8 +24,6 @@ from drill_twin.errors import RecordingError
 from drill_twin.recording import cdr
 from drill_twin.recording.format import MSG_OVERHEAD, PathLike, ROSBAG2_METADATA_VERSION
 
-__all__ = ['McapRecorder']
-
 _COMPRESSION = {'zstd': CompressionType.ZSTD, 'lz4': CompressionType.LZ4,
                 'none': CompressionType.NONE}
 _U64, _U32 = 2 ** 64, 2 ** 32
@@ -165,7 +163,6 @@ class McapRecorder:
         self._write_bag_metadata()
         self._stream.flush()
 
-    # -- context manager ---------------------------------------------------------------
     def __enter__(self) -> 'McapRecorder':
         """Return self."""
         return self
@@ -174,7 +171,6 @@ class McapRecorder:
         """Finish the file, also when leaving on an exception."""
         self.finish()
 
-    # -- channels ----------------------------------------------------------------------
     def add_channel(self, topic: str, type_name: str, qos: Any = None, *,
                     definition: Optional[str] = None, type_hash: Optional[str] = None) -> int:
         """Register ``topic`` (idempotent) and return its MCAP channel id.
@@ -219,7 +215,6 @@ class McapRecorder:
             self._topics[topic] = _Topic(channel_id, type_name, qos_text, type_hash)
             return channel_id
 
-    # -- writing -----------------------------------------------------------------------
     def write_raw(self, topic: str, data: bytes, log_time_ns: int, publish_time_ns: int,
                   sequence: int = 0) -> None:
         """Write one pre-serialised CDR message (bytes as received from rmw).
@@ -326,7 +321,6 @@ class McapRecorder:
         """True once :meth:`finish` has run."""
         return self._finished
 
-    # -- closing -----------------------------------------------------------------------
     def _write_bag_metadata(self) -> None:
         count = sum(entry.count for entry in self._topics.values())
         start = self._start_ns or 0
