@@ -91,11 +91,9 @@ def orbit_figure(runs: Sequence[RunAnalysis], path: Path) -> bool:
         return False
     fig = new_figure(5.2 * len(runs), 5.6)
     axes = fig.subplots(1, len(runs), squeeze=False)[0]
-    clearance = max(r.settings.clearance for r in runs)
-    reach = clearance
-    for r in usable:
-        reach = max(reach, float(np.max(np.abs(r.series['disp_x'].ys))),
-                    float(np.max(np.abs(r.series['disp_y'].ys))))
+    reach = max([r.settings.clearance for r in runs]
+                + [float(np.max(np.abs(r.series[k].ys))) for r in usable
+                   for k in ('disp_x', 'disp_y')])
     lim = 1e3 * reach * 1.12
     phi = np.linspace(0, 2 * np.pi, 361)
     for ax, r in zip(axes, runs):

@@ -240,12 +240,9 @@ class LiveAnalyzer:
     def _psd_rows(self, spectra: dict[str, tuple[np.ndarray, np.ndarray]]
                   ) -> tuple[np.ndarray, dict[str, np.ndarray]]:
         """The spectra on the frequency axis of the first stream that has one."""
-        freq = np.empty(0)
-        for name in ACCEL_STREAMS + POSITION_STREAMS:
-            if name in spectra:
-                f0 = spectra[name][0]
-                freq = f0[f0 <= self.settings.psd_max_frequency]
-                break
+        f0 = next((spectra[n][0] for n in ACCEL_STREAMS + POSITION_STREAMS if n in spectra),
+                  np.empty(0))
+        freq = f0[f0 <= self.settings.psd_max_frequency]
         rows = {}
         for name in ACCEL_STREAMS + POSITION_STREAMS:
             for k, axis in enumerate('xy'):

@@ -195,17 +195,14 @@ def _markdown(doc: dict[str, Any]) -> str:
         lines.append('')
     lines += ['## Key numbers', '']
     rows = doc.get('comparison') or comparison_table(runs)
-    if len(runs) > 1:
-        lines += ['| quantity | unit | ' + ' | '.join(r['label'] for r in runs) + ' | ratio |',
-                  '|---|---|' + '---:|' * len(runs) + '---:|']
-        for row in rows:
-            lines.append(f'| {row["quantity"]} | {row["unit"]} | '
-                         + ' | '.join(_fmt(v) for v in row['values'])
-                         + f' | {_fmt(row["ratio"])} |')
-    else:
-        lines += ['| quantity | unit | value |', '|---|---|---:|']
-        for row in rows:
-            lines.append(f'| {row["quantity"]} | {row["unit"]} | {_fmt(row["values"][0])} |')
+    multi = len(runs) > 1
+    heads = [r['label'] for r in runs] + ['ratio'] if multi else ['value']
+    lines += ['| quantity | unit | ' + ' | '.join(heads) + ' |',
+              '|---|---|' + '---:|' * len(heads)]
+    for row in rows:
+        cells = row['values'] + ([row['ratio']] if multi else [])
+        lines.append(f'| {row["quantity"]} | {row["unit"]} | '
+                     + ' | '.join(_fmt(v) for v in cells) + ' |')
     lines += ['', '## Figures', '']
     for key, fname in doc.get('figures', {}).items():
         lines += [f'### {_FIGURE_TITLES.get(key, key)}', '', f'![{key}]({fname})', '']

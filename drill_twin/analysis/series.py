@@ -87,21 +87,22 @@ def build_series(rec: Recording, settings: AnalysisSettings, span: tuple[float, 
     out: dict[str, Series] = {}
     t0 = rec.t0_ns
 
-    def pair(topic: str, cols: tuple[str, str], names: tuple[str, str],
-             labels: tuple[str, str], unit: str) -> Optional[tuple]:
+    def pair(topic: str, cols: tuple[str, ...], names: tuple[str, str],
+             labels: tuple[str, str], unit: str, quiet: bool = False) -> Optional[tuple]:
         stream = rec.get(topic)
         if stream is None or len(stream) < 16 or not all(c in stream for c in cols):
             return None
         if not all(_has_values(stream, c) for c in cols):
             # e.g. a measured /rig/truth (imported probe data) carries no contact force
-            notes.append(f'{topic}: no {", ".join(cols)} values; not analysed')
+            if not quiet:
+                notes.append(f'{topic}: no {", ".join(cols)} values; not analysed')
             return None
         t_s, data, fs = _grid(stream, cols, t0)
         raw = np.column_stack([data[c] for c in cols])
         if topic == '/rig/accel' and stream.frame_id == 'chuck':
             raw = np.column_stack(_chuck_to_stator(rec, t_s, raw[:, 0], raw[:, 1], notes))
         filt, ok = _lowpass(raw, fs, settings, topic, notes)
-        _add_pair(out, names, labels, unit, f'{topic} {cols[0]}, {cols[1]}', t_s, raw, filt,
+        _add_pair(out, names, labels, unit, f'{topic} {", ".join(cols)}', t_s, raw, filt,
                   span, fs, ok)
         return t_s, filt, fs, ok
 
@@ -132,18 +133,10 @@ def build_series(rec: Recording, settings: AnalysisSettings, span: tuple[float, 
                       t_s, disp, disp, span, fs, ok)
             _add_pair(out, names_v, (f'velocity x{tag}', f'velocity y{tag}'), 'm/s', src,
                       t_s, vel, vel, span, fs, ok)
-    for topic, col, name, label, unit in (
-            ('/rig/torque', 'tz', 'torque', 'shaft torque (strain gauge)', 'N*m'),
-            ('/drive/state', 'effort', 'drive_effort', 'drive reaction torque', 'N*m')):
-        stream = rec.get(topic)
-        if stream is None or len(stream) < 16 or col not in stream \
-                or not _has_values(stream, col):
-            continue
-        t_s, data, fs = _grid(stream, (col,), t0)
-        raw = data[col][:, None]
-        filt, ok = _lowpass(raw, fs, settings, topic, notes)
-        _add_pair(out, (name, ''), (label, ''), unit, f'{topic} {col}', t_s, raw, filt, span,
-                  fs, ok)
+    pair('/rig/torque', ('tz',), ('torque', ''), ('shaft torque (strain gauge)', ''), 'N*m',
+         quiet=True)
+    pair('/drive/state', ('effort',), ('drive_effort', ''), ('drive reaction torque', ''), 'N*m',
+         quiet=True)
     contact_src = '/twin/contact_force'
     if rec.get(contact_src) is None and rec.get('/rig/truth') is not None:
         contact_src = '/rig/truth'

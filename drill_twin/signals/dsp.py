@@ -59,12 +59,9 @@ class StreamingLowpass:
 
     Parameters
     ----------
-    fs : float
-        Sampling rate in Hz.
-    cutoff : float, optional
-        -3 dB frequency in Hz (default 20 Hz, as in the paper).
-    order : int, optional
-        Butterworth order (default 3).
+    fs, cutoff, order : float, float, int
+        Sampling rate and -3 dB frequency in Hz, Butterworth order: as in
+        :func:`design_lowpass` (defaults 20 Hz and 3).
     n_channels : int, optional
         Number of channels. If omitted it is taken from the first sample or block.
 
@@ -222,12 +219,8 @@ def zero_phase_lowpass(x: ArrayLike, fs: float, cutoff: float = 20.0,
     ----------
     x : array_like, shape (n,) or (n, n_channels)
         Signal, time on axis 0.
-    fs : float
-        Sampling rate in Hz.
-    cutoff : float, optional
-        Cut-off of the underlying filter in Hz (default 20).
-    order : int, optional
-        Order of the underlying filter (default 3).
+    fs, cutoff, order : float, float, int
+        Of the underlying filter, as in :func:`design_lowpass` (Hz, Hz, -).
 
     Returns
     -------
@@ -252,8 +245,7 @@ def zero_phase_lowpass(x: ArrayLike, fs: float, cutoff: float = 20.0,
 def integration_gain(f: ArrayLike, highpass: float = 0.3, order: int = 2) -> Any:
     """Amplitude factor :func:`integrate_acceleration` applies at frequency ``f`` (Hz).
 
-    ``1 / sqrt(1 + (highpass / f)**(2 * order))``, the magnitude of a Butterworth
-    high-pass; 0 at DC. With the defaults: 0.9916 at 0.83 Hz, 0.9995 at 1.67 Hz.
+    ``1 / sqrt(1 + (highpass / f)**(2 * order))``, a Butterworth high-pass magnitude; 0 at DC.
     """
     f_a = np.abs(np.asarray(f, dtype=np.float64))
     with np.errstate(divide='ignore'):
@@ -274,21 +266,12 @@ def integrate_acceleration(a: ArrayLike, fs: float, *, highpass: float | None = 
                            order: int = 2) -> tuple[FloatArray, FloatArray]:
     """Velocity and displacement from acceleration, with drift control (offline).
 
-    Method:
-
-    1. remove the mean of ``a`` (sensor bias; unobservable anyway);
-    2. trapezoidal integration to velocity, then remove the least-squares line (the
-       unknown initial velocity and residual bias);
-    3. trapezoidal integration of that velocity to displacement, remove its
-       least-squares line (unknown initial position);
-    4. one zero-phase high-pass of Butterworth magnitude (``order``, -3 dB at
-       ``highpass``) on each result, applied in the DCT domain (mirror extension, no
-       wrap-around) to remove the random-walk drift that noise integrates into.
-
-    The high-pass is applied once per output, so the in-band amplitude factor is
-    :func:`integration_gain`; trapezoidal integration is phase-exact with a gain error of
-    ``(w dt)**2 / 12``. Keep ``highpass`` a few times below the band of interest; results
-    are least reliable within about ``1 / highpass`` seconds of either end.
+    The mean of ``a`` is removed, each trapezoidal integration (to velocity, then
+    displacement) is followed by removing its least-squares line (unknown initial value),
+    and one zero-phase high-pass of Butterworth magnitude (DCT domain: no wrap-around)
+    removes the random-walk drift from each result; its in-band factor is
+    :func:`integration_gain`. Keep ``highpass`` a few times below the band of interest;
+    results are least reliable within about ``1 / highpass`` s of either end.
 
     Parameters
     ----------
@@ -297,19 +280,14 @@ def integrate_acceleration(a: ArrayLike, fs: float, *, highpass: float | None = 
     fs : float
         Sampling rate in Hz.
     highpass : float or None, optional
-        High-pass corner in Hz (default 0.3, below the 0.83 Hz drive line). None skips
-        step 4 (polynomial drift removal only).
+        High-pass corner in Hz (default 0.3); None: line removal only.
     order : int, optional
-        Butterworth order of the high-pass (default 2). Below ``highpass`` the
-        displacement response to acceleration noise falls as ``f**(order - 2)``, so
-        ``order >= 3`` is advisable for noisy sensors.
+        Butterworth order of the high-pass (default 2; ``>= 3`` for noisy sensors).
 
     Returns
     -------
-    velocity : ndarray, same shape as ``a``
-        In m/s.
-    displacement : ndarray, same shape as ``a``
-        In m.
+    velocity, displacement : ndarray, same shape as ``a``
+        In m/s and m.
 
     Raises
     ------

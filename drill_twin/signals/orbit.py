@@ -68,39 +68,24 @@ def orbit_metrics(x: ArrayLike, y: ArrayLike, *, fs: float | None = None,
     Returns
     -------
     OrbitMetrics
-        ``centre_x_m``, ``centre_y_m``
-            Orbit centre, m: the mean position over the longest leading span of whole
-            turns (the whole record if there is less than one turn or no consistent
-            whirl), so an orbit cut mid-turn is not biased towards the extra part.
+        ``centre_x_m``, ``centre_y_m``: mean position (m) over the longest leading span of
+        whole turns (the whole record without one turn or a consistent whirl).
         ``mean_radius_m``, ``radial_spread_m``, ``radius_p5_m``, ``radius_p95_m``,
-        ``max_radius_m``
-            Statistics of ``r = hypot(x, y)``, the distance from the *stator* centre:
-            mean, standard deviation, 5th and 95th percentiles, maximum; m.
-        ``orbit_radius_m``
-            Mean distance from the *orbit* centre, m (the radius of an off-centre
-            circle).
-        ``semi_major_m``, ``semi_minor_m``, ``major_axis_angle_rad``
-            From the eigen-decomposition of the covariance of (x, y) about the orbit
-            centre over the same span: ``sqrt(2 * eigenvalue)``, exact for an ellipse;
-            angle of the major axis from +x in (-pi/2, pi/2].
-        ``aspect_ratio``
-            ``semi_minor_m / semi_major_m`` in [0, 1]; 1 for a circle, 0 for a line;
-            NaN when stationary.
-        ``whirl_direction``
-            ``'forward'`` (counter-clockwise, positive rate about +z), ``'backward'`` or
-            ``'none'`` (stationary, or no consistent sense of rotation).
-        ``whirl_frequency_hz``
-            Signed mean whirl rate about the orbit centre, Hz: the mean rate of the
-            unwrapped polar angle, taken as whole turns completed divided by the
-            (interpolated) time they took -- exact for any periodic orbit -- or, with
-            less than one turn, net angle / duration / 2 pi. Positive forward,
-            negative backward, 0.0 for ``'none'``, NaN without a time base.
-            Unwrapping needs an orbit that encloses its centre and less than half a
-            revolution per sample.
-        ``whirl_consistency``
-            ``|sum(dtheta)| / sum(|dtheta|)`` in [0, 1].
-        ``n_samples``, ``duration_s``
-            Record size; duration NaN without a time base.
+        ``max_radius_m``: mean, standard deviation, 5th and 95th percentiles and maximum of
+        ``r = hypot(x, y)``, the distance from the *stator* centre, m.
+        ``orbit_radius_m``: mean distance from the *orbit* centre, m.
+        ``semi_major_m``, ``semi_minor_m``, ``major_axis_angle_rad``: ``sqrt(2 *
+        eigenvalue)`` of the covariance about the orbit centre over the same span (exact
+        for an ellipse), m; major-axis angle from +x in (-pi/2, pi/2].
+        ``aspect_ratio``: ``semi_minor_m / semi_major_m`` in [0, 1]; NaN when stationary.
+        ``whirl_direction``: ``'forward'``, ``'backward'`` or ``'none'`` (stationary or
+        no consistent sense of rotation).
+        ``whirl_frequency_hz``: signed mean rate of the unwrapped polar angle about the
+        orbit centre, Hz: whole turns over the (interpolated) time they took, or with less
+        than one turn net angle / duration / 2 pi; 0.0 for ``'none'``, NaN without a time
+        base. Needs an orbit enclosing its centre and under half a turn per sample.
+        ``whirl_consistency``: ``|sum(dtheta)| / sum(|dtheta|)`` in [0, 1].
+        ``n_samples``, ``duration_s``: record size; duration NaN without a time base.
 
     Raises
     ------

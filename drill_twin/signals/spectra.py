@@ -138,13 +138,7 @@ def spectrogram(x: ArrayLike, fs: float, *, nperseg: int | None = None,
 
     Parameters
     ----------
-    x : array_like, shape (n,) or (n, n_channels)
-        Signal, time on axis 0, at least 16 samples.
-    fs : float
-        Sampling rate in Hz.
-    nperseg, noverlap : int, optional
-        Segment length and overlap in samples.
-    window, detrend : optional
+    x, fs, nperseg, noverlap, window, detrend
         As in :func:`psd`.
 
     Returns

@@ -135,13 +135,8 @@ def run_case(cfg: Config, settings: SweepSettings) -> dict[str, Any]:
     orbit = orbit_metrics(out.x, out.y, fs=fs)
     spectrum = spectrum_metrics(*psd(np.column_stack([out.x, out.y]), fs),
                                 sync_frequency(omega))
+    row.update({k: getattr(orbit, k) for k in METRICS[:6]})       # the orbit's columns
     row.update({
-        'mean_radius_m': orbit.mean_radius_m,
-        'radial_spread_m': orbit.radial_spread_m,
-        'max_radius_m': orbit.max_radius_m,
-        'aspect_ratio': orbit.aspect_ratio,
-        'whirl_direction': orbit.whirl_direction,
-        'whirl_frequency_hz': orbit.whirl_frequency_hz,
         'dominant_frequency_hz': spectrum.dominant_frequency_hz,
         'synchronous_ratio': spectrum.synchronous_ratio,
         'mud_force_rms_n': float(np.sqrt(np.mean(out.mud_fx ** 2 + out.mud_fy ** 2))),
