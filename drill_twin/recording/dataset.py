@@ -42,45 +42,29 @@ FloatArray = NDArray[np.float64]
 
 @dataclass
 class Stream:
-    """One topic as arrays.
-
-    Attributes
-    ----------
-    topic, type_name : str
-        Topic and ROS 2 type (``pkg/msg/Type``).
-    t_ns : ndarray of int64, shape (n,)
-        Sample times in ns on the recording's stamp clock, increasing.
-    columns : dict of str to ndarray, shape (n,)
-        Named float64 columns (see the module docstring for names and units).
-    time_source : {'header', 'log'}
-        Where ``t_ns`` came from.
-    frame_id : str
-        ``header.frame_id`` of the first message ('' without a header).
-    rate_hz : float or None
-        ``1 / median interval``, Hz; None below two samples.
-    n_gaps : int
-        Intervals longer than ``GAP_FACTOR`` median intervals.
-    max_gap_s : float
-        Longest interval, s (0 below two samples).
-    jitter : float
-        Median absolute deviation of the intervals over the median interval.
-    n_dropped : int
-        Samples dropped as exact duplicates of an earlier time.
-    reordered : bool
-        True if the messages were not in time order (they are sorted).
-    """
+    """One topic as arrays (``t_ns``: int64 ns on the recording's stamp clock, increasing)."""
 
     topic: str
+    #: ROS 2 type, ``pkg/msg/Type``
     type_name: str
     t_ns: NDArray[np.int64]
+    #: named float64 columns, shape (n,), SI units (names: see the module docstring)
     columns: dict[str, FloatArray]
+    #: where ``t_ns`` came from: 'header' or 'log'
     time_source: str = 'header'
+    #: ``header.frame_id`` of the first message ('' without a header)
     frame_id: str = ''
+    #: ``1 / median interval``, Hz; None below two samples
     rate_hz: Optional[float] = None
+    #: intervals longer than ``GAP_FACTOR`` median intervals
     n_gaps: int = 0
+    #: longest interval, s (0 below two samples)
     max_gap_s: float = 0.0
+    #: median absolute deviation of the intervals over the median interval
     jitter: float = 0.0
+    #: samples dropped as exact duplicates of an earlier time
     n_dropped: int = 0
+    #: True if the messages were not in time order (they are sorted)
     reordered: bool = False
 
     def __len__(self) -> int:
@@ -159,40 +143,26 @@ class Stream:
 
 @dataclass
 class Recording:
-    """The loaded (window of a) recording.
+    """The loaded (window of a) recording; times in s count from ``t0_ns``."""
 
-    Attributes
-    ----------
-    path : str
-        The MCAP file or bag directory.
-    streams : dict of str to Stream
-        Loaded topics that had at least one message in the window.
-    t0_ns : int
-        Recording start on the stamp clock, ns (window times count from here).
-    duration_s : float
-        Length of the whole recording (first to last log time), s.
-    window_start_s, window_end_s : float
-        The window that was loaded, s from the recording start (end clipped to the
-        recording).
-    missing : tuple of str
-        Contract topics with no message in the window.
-    other_topics : tuple of str
-        Topics in the file that were not loaded (e.g. ``/analysis/...``).
-    clock_offset_ns : int
-        Median ``stamp - log time`` of the stamped topics, ns (0 if none).
-    warnings : list of str
-        Everything that was warned about while loading.
-    """
-
+    #: the MCAP file or bag directory
     path: str
+    #: loaded topics that had at least one message in the window
     streams: dict[str, Stream]
+    #: recording start on the stamp clock, ns
     t0_ns: int
+    #: length of the whole recording (first to last log time), s
     duration_s: float
+    #: the window that was loaded, s from the start (end clipped to the recording)
     window_start_s: float
     window_end_s: float
+    #: contract topics with no message in the window
     missing: tuple[str, ...] = ()
+    #: topics in the file that were not loaded (e.g. ``/analysis/...``)
     other_topics: tuple[str, ...] = ()
+    #: median ``stamp - log time`` of the stamped topics, ns (0 if none)
     clock_offset_ns: int = 0
+    #: everything that was warned about while loading
     warnings: list[str] = field(default_factory=list)
 
     def __contains__(self, topic: object) -> bool:
@@ -377,15 +347,11 @@ def load_recording(path: PathLike, start_s: Optional[float] = None,
         stream = Stream(topic, col.type_name, t, cols, source, col.frame_id or '', rate,
                         n_gaps, max_gap, jitter, n_dup, reordered)
         if topic != '/drive/command' and stream.irregular:
-            what = []
-            if n_gaps:
-                what.append(f'{n_gaps} gap(s), longest {max_gap:.3g} s')
-            if jitter > JITTER_LIMIT:
-                what.append(f'jitter {100 * jitter:.1f} % of the interval')
-            if n_dup:
-                what.append(f'{n_dup} duplicate stamp(s) dropped')
-            if reordered:
-                what.append('out-of-order stamps sorted')
+            what = [text for flag, text in (
+                (n_gaps, f'{n_gaps} gap(s), longest {max_gap:.3g} s'),
+                (jitter > JITTER_LIMIT, f'jitter {100 * jitter:.1f} % of the interval'),
+                (n_dup, f'{n_dup} duplicate stamp(s) dropped'),
+                (reordered, 'out-of-order stamps sorted')) if flag]
             _warn_list(log, f'{topic}: irregular sampling at {rate or 0:.4g} Hz '
                        f'({"; ".join(what)}); it is resampled uniformly for filtering')
         streams[topic] = stream

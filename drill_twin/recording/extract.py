@@ -182,12 +182,9 @@ class RawCollector:
                                    words[:, 4:].copy().view('<u4')[:, 0])
         else:
             stamps = logs
-        cols = {}
-        for name, off in self.columns.items():
-            if off < 0:
-                cols[name] = np.full(n, np.nan)
-            else:
-                cols[name] = np.ascontiguousarray(rows[:, off:off + 8]).view('<f8')[:, 0].copy()
+        cols = {name: np.full(n, np.nan) if off < 0 else
+                np.ascontiguousarray(rows[:, off:off + 8]).view('<f8')[:, 0].copy()
+                for name, off in self.columns.items()}
         return stamps, logs, cols
 
     def counts_ok(self) -> bool:

@@ -108,7 +108,6 @@ class Source:
 
     def _damaged(self, reason: str) -> None:
         self.damage = reason
-        return None
 
     def close(self) -> None:
         self.file.close()
@@ -199,13 +198,10 @@ def records(src: Source, topics: Optional[Iterable[str]], start_ns: Optional[int
                     warn_partial(f'{src.path}: messages of channel {record.channel_id} skipped '
                                  '(its channel record was lost)')
                 continue
-            if wanted is not None and channel.topic not in wanted:
-                continue
-            if start_ns is not None and record.log_time < start_ns:
-                continue
-            if end_ns is not None and record.log_time >= end_ns:
-                continue
-            yield schemas.get(channel.schema_id), channel, record
+            if ((wanted is None or channel.topic in wanted)
+                    and (start_ns is None or record.log_time >= start_ns)
+                    and (end_ns is None or record.log_time < end_ns)):
+                yield schemas.get(channel.schema_id), channel, record
 
 
 def iter_messages(path: PathLike, topics: Optional[Iterable[str]] = None,
@@ -213,10 +209,9 @@ def iter_messages(path: PathLike, topics: Optional[Iterable[str]] = None,
                   end_ns: Optional[int] = None) -> Iterator[tuple[str, str, int, int, Any]]:
     """Yield ``(topic, type_name, log_time_ns, publish_time_ns, msg)`` from a recording.
 
-    Indexed files are read in log-time order through their index. Unfinished or damaged
-    files are read linearly in file order (a :class:`RecordingWarning` says so) and yield
-    every message that is still readable. ``msg`` is decoded with ``mcap_ros2`` (objects
-    with the message fields as attributes).
+    Indexed files are read in log-time order, unfinished or damaged ones linearly in file
+    order (with a :class:`RecordingWarning`), yielding every message still readable.
+    ``msg`` is decoded with ``mcap_ros2`` (objects with the message fields as attributes).
 
     Parameters
     ----------

@@ -194,9 +194,6 @@ class Replayer:
     def _wall_due(self, t_ns: int) -> float:
         return self._wall0 + (t_ns - self._t0) * 1e-9 / self.options.rate
 
-    def _recording_time(self, wall: float) -> int:
-        return self._t0 + int((wall - self._wall0) * self.options.rate * 1e9)
-
     def _wait_until(self, due: float) -> bool:
         """Sleep until wall time ``due`` (ticking the clock, honouring pause); False = stop."""
         period = self.options.clock_period
@@ -208,7 +205,7 @@ class Replayer:
                     return False
             now = time.monotonic()
             if self._clock is not None and now >= self._next_tick:
-                self._clock(self._recording_time(now))
+                self._clock(self._t0 + int((now - self._wall0) * self.options.rate * 1e9))
                 self.stats.clock_ticks += 1
                 self._next_tick = now + period
             if now >= due:
@@ -256,7 +253,8 @@ class Replayer:
 
     def _read(self):
         """Messages in schedule order; by stamp through a heap holding ``REORDER_NS``."""
-        topics = [t for t in self._all_topics() if self._wanted(t)]
+        inv = {v: k for k, v in self.options.remap.items()}
+        topics = [t for t in (inv.get(c, c) for c in self.channels) if self._wanted(t)]
         stamp = self.options.timing == 'stamp'
         heap: list = []
         seq = 0
@@ -274,10 +272,6 @@ class Replayer:
         while heap:
             t0, _, tp, ty, d = heapq.heappop(heap)
             yield tp, ty, t0, d
-
-    def _all_topics(self) -> list[str]:
-        inv = {v: k for k, v in self.options.remap.items()}
-        return [inv.get(t, t) for t in self.channels]
 
     def run(self) -> ReplayStats:
         """Replay (blocking) until the end (or forever with ``loop``) or :meth:`stop`.

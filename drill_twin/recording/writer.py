@@ -141,7 +141,6 @@ class McapRecorder:
         except OSError as exc:
             raise RecordingError(
                 f'cannot create recording {self.path!r}: {exc.strerror or exc}') from None
-        self._compression = compression
         self._chunk_size = chunk_size
         self._flush_interval = flush_interval_s
         self._clock = clock
