@@ -9,7 +9,6 @@ from __future__ import annotations
 import math
 import os
 import re
-import time
 
 import numpy as np
 import pytest
@@ -28,6 +27,7 @@ from rclpy.qos import QoSProfile  # noqa: E402
 from sensor_msgs.msg import Imu, JointState  # noqa: E402
 from std_msgs.msg import Float64MultiArray  # noqa: E402
 
+from conftest import spin_until  # noqa: E402
 from drill_twin.errors import ConfigError  # noqa: E402
 from drill_twin.analysis.live import PSD_ROWS  # noqa: E402
 from drill_twin.nodes.analysis import AnalysisNode  # noqa: E402
@@ -65,23 +65,11 @@ def lab(ctx):
                                got['filtered'].append, 1000)
     ex.add_node(node)
     ex.add_node(feeder)
-    deadline = time.monotonic() + 10
-    while time.monotonic() < deadline and not all(
-            p.get_subscription_count() for p in pubs.values()):
-        ex.spin_once(timeout_sec=0.05)
+    spin_until(ex, lambda: all(p.get_subscription_count() for p in pubs.values()), 10)
     yield ex, node, feeder, pubs, got
     ex.shutdown(timeout_sec=1.0)
     node.destroy_node()
     feeder.destroy_node()
-
-
-def spin_until(ex, predicate, timeout: float) -> bool:
-    deadline = time.monotonic() + timeout
-    while not predicate():
-        if time.monotonic() > deadline:
-            return bool(predicate())
-        ex.spin_once(timeout_sec=0.02)
-    return True
 
 
 def publish_orbit(ex, node, pubs, seconds: float, nan_at=()) -> int:

@@ -32,6 +32,7 @@ from geometry_msgs.msg import WrenchStamped  # noqa: E402
 from sensor_msgs.msg import Imu, JointState  # noqa: E402
 from std_msgs.msg import Float64  # noqa: E402
 
+from conftest import spin_for, spin_until  # noqa: E402
 from drill_twin.errors import ConfigError, RecordingError  # noqa: E402
 from drill_twin.recording.reader import iter_messages  # noqa: E402
 from drill_twin.recording.summary import summary  # noqa: E402
@@ -65,15 +66,6 @@ def executor(ctx):
     ex = SingleThreadedExecutor(context=ctx)
     yield ex
     ex.shutdown(timeout_sec=1.0)
-
-
-def spin_until(executor, predicate, timeout: float) -> bool:
-    deadline = time.monotonic() + timeout
-    while not predicate():
-        if time.monotonic() > deadline:
-            return bool(predicate())
-        executor.spin_once(timeout_sec=0.02)
-    return True
 
 
 def make_recorder(ctx, path, **params) -> RecorderNode:
@@ -142,7 +134,7 @@ def publish_all(executor, pubs, n: int) -> dict:
             pub.publish(msg)
             sent[topic].append(key(topic, msg))
         if i % 10 == 9:
-            executor.spin_once(timeout_sec=0.0)
+            spin_for(executor, 0.0)
     return sent
 
 
@@ -332,7 +324,7 @@ def test_signalled_recorder_leaves_complete_indexed_file(ctx, executor, tmp_path
         assert spin_until(executor, lambda: all(
             p.get_subscription_count() >= 1 for p in pubs.values()), 30.0), 'no recorder'
         # Discovery is asynchronous on both sides: give the writer -> reader match time.
-        executor.spin_once(timeout_sec=0.5)
+        spin_for(executor, 0.5)
         sent = publish_all(executor, {'/t/joint': pubs['/t/joint']}, 100)
         for i in range(20):
             pubs['/t/imu'].publish(message(Imu, i))

@@ -17,8 +17,6 @@ import argparse
 import math
 from pathlib import Path
 
-__all__ = ['add_parser', 'cmd_analyze', 'analyze_to_report']
-
 
 def _seconds(text: str) -> float:
     try:

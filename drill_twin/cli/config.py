@@ -26,6 +26,3 @@ def cmd_config(args: argparse.Namespace) -> int:
     for key, value in cfg.to_dict().items():
         print(f'{key} = {value!r}')
     return 0
-
-
-__all__ = ['add_parser', 'cmd_config']

@@ -25,6 +25,8 @@ import threading
 import time
 from pathlib import Path
 
+from drill_twin.errors import ConfigError
+
 MEASURED_TOPICS = ('/drive/command', '/drive/state', '/rig/accel', '/rig/torque',
                    '/rig/truth')
 
@@ -59,16 +61,17 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=cmd_lab)
 
 
-def _overrides(items: list[str]) -> list:
+def _overrides(*items: list[str], prefix: str = '') -> list:
+    """``--set``-style items (later ones win) as rclpy Parameters, keys starting ``prefix``."""
     from rclpy.parameter import Parameter
 
     from drill_twin.config import parse_set
-    return [Parameter(k, value=v) for k, v in parse_set(items).items()]
+    values = {k: v for item in items for k, v in parse_set(item).items()}
+    return [Parameter(k, value=v) for k, v in values.items() if k.startswith(prefix)]
 
 
 def cmd_lab(args: argparse.Namespace) -> int:
     from drill_twin.config import Config
-    from drill_twin.errors import ConfigError
     if args.domain_id is not None:
         if not 0 <= args.domain_id <= 232:
             raise ConfigError(f'--domain-id {args.domain_id} is out of range: [0, 232]')
@@ -97,163 +100,136 @@ def cmd_lab(args: argparse.Namespace) -> int:
     return 0
 
 
-def _context(args):
-    import rclpy
-    from rclpy.signals import SignalHandlerOptions
+class _Lab:
+    """The nodes of one lab run in one executor of a private context, shut down together."""
 
-    from drill_twin.resources import config_file
-    if args.config is None:
-        args.config = config_file('lab.yaml')
-    elif args.config == 'none':
-        args.config = None
-    ros_args = ['--ros-args', '--params-file', args.config] if args.config else []
-    if args.config and not os.path.exists(args.config):
-        from drill_twin.errors import ConfigError
-        raise ConfigError(f'--config {args.config!r}: no such file')
-    ctx = rclpy.Context()
-    rclpy.init(args=['drill-twin-lab'] + ros_args, context=ctx,
-               signal_handler_options=SignalHandlerOptions.NO)
-    return ctx
+    def __init__(self, args: argparse.Namespace) -> None:
+        import rclpy
+        from rclpy.signals import SignalHandlerOptions
 
-
-def _spin(executor, until, timeout: float) -> bool:
-    """Spin until ``until()`` or SIGINT/SIGTERM or ``timeout`` s; True if ``until`` held."""
-    from drill_twin.nodes.runtime import spin_until
-    stop = threading.Event()
-    previous = {s: signal.signal(s, lambda *_: stop.set())
-                for s in (signal.SIGINT, signal.SIGTERM)}
-    try:
-        spin_until(executor, lambda: stop.is_set() or until(), timeout)
-    finally:
-        for s, h in previous.items():
-            signal.signal(s, h)
-    return until()
-
-
-def _run_live(args, profile) -> dict:
-    import rclpy
-
-    from drill_twin.nodes.runtime import make_executor
-    from drill_twin.nodes.operator import OperatorNode, PerformanceMonitor
-    from drill_twin.nodes.rig import RigNode
-    from drill_twin.nodes.sensors import AccelerometerNode, StrainGaugeNode
-    from drill_twin.nodes.servo_drive import ServoDriveNode
-    from drill_twin.nodes.twin import TwinNode
-    ctx = _context(args)
-    lab = None
-    try:
-        common = _overrides(args.set)
-        lab = _Composition(make_executor(args.executor, context=ctx))
-        executor, add = lab.executor, lab.add
-        recorder = lab.recorder(ctx, args)
-        drive = add(ServoDriveNode(context=ctx))
-        add(RigNode(context=ctx, parameter_overrides=common + _overrides(args.rig_set)))
-        add(AccelerometerNode(context=ctx, parameter_overrides=_sensor_overrides(args)))
-        add(StrainGaugeNode(context=ctx, parameter_overrides=_sensor_overrides(args)))
-        add(TwinNode(context=ctx, parameter_overrides=common + _overrides(args.twin_set)))
-        add(_analysis_node(ctx))
-        monitor = add(PerformanceMonitor(context=ctx))
-        # let the recorder and every subscriber discover the publishers first
-        _spin(executor, lambda: False, 1.5 if recorder else 0.5)
-        operator = add(OperatorNode(profile, args.duration, context=ctx))
-        t0 = time.monotonic()
-        finished = _spin(executor, lambda: operator.done, args.duration + 30.0)
-        _spin(executor, lambda: False, 0.3)       # last messages in flight
-        wall = time.monotonic() - t0
-        return {'mode': 'live', 'finished': finished, 'wall_s': wall,
-                'commands': operator.commands_sent, 'drive_rejected': drive.rejected,
-                **monitor.summary(),
-                'recorded': dict(recorder.message_counts) if recorder else None,
-                'record': args.record}
-    finally:
-        if lab is not None:
-            lab.shutdown()
-        rclpy.try_shutdown(context=ctx)
-
-
-class _Composition:
-    """The nodes of one lab run in one executor; closed (final publications) together."""
-
-    def __init__(self, executor):
-        self.executor = executor
+        from drill_twin.nodes.runtime import make_executor
+        from drill_twin.resources import config_file
+        if args.config is None:
+            args.config = config_file('lab.yaml')
+        elif args.config == 'none':
+            args.config = None
+        if args.config and not os.path.exists(args.config):
+            raise ConfigError(f'--config {args.config!r}: no such file')
+        ros_args = ['--ros-args', '--params-file', args.config] if args.config else []
+        self.context = rclpy.Context()
+        rclpy.init(args=['drill-twin-lab'] + ros_args, context=self.context,
+                   signal_handler_options=SignalHandlerOptions.NO)
         self.nodes: list = []
+        self.executor = make_executor(args.executor, context=self.context)
 
-    def add(self, node):
+    def __enter__(self) -> '_Lab':
+        return self
+
+    def __exit__(self, *exc) -> None:
+        """The drive ramps to rest first, then every node closes (final publications)."""
+        import rclpy
+
+        from drill_twin.nodes.runtime import close_nodes, stop_nodes
+        try:
+            stop_nodes(self.nodes)
+            close_nodes(self.nodes, self.executor)
+        finally:
+            rclpy.try_shutdown(context=self.context)
+
+    def add(self, node_class, overrides=(), **kwargs):
+        """A ``node_class`` node of the lab's context with these parameter overrides."""
+        node = node_class(context=self.context, parameter_overrides=list(overrides), **kwargs)
         self.nodes.append(node)
         self.executor.add_node(node)
         return node
 
-    def shutdown(self) -> None:
-        """The drive ramps to rest first, then every node closes (final publications)."""
-        from drill_twin.nodes.runtime import close_nodes, stop_nodes
-        stop_nodes(self.nodes)
-        close_nodes(self.nodes, self.executor)
+    def spin(self, until, timeout: float) -> bool:
+        """Spin until ``until()``, SIGINT/SIGTERM or ``timeout`` s; True if ``until`` held."""
+        from drill_twin.nodes.runtime import spin_until
+        stop = threading.Event()
+        previous = {s: signal.signal(s, lambda *_: stop.set())
+                    for s in (signal.SIGINT, signal.SIGTERM)}
+        try:
+            spin_until(self.executor, lambda: stop.is_set() or until(), timeout)
+        finally:
+            for s, h in previous.items():
+                signal.signal(s, h)
+        return until()
 
-    def recorder(self, ctx, args, *extra):
+    def recorder(self, args: argparse.Namespace, *extra):
         """The recorder node if ``--record`` was given, else None."""
         if not args.record:
             return None
         from rclpy.parameter import Parameter
 
         from drill_twin.nodes.recorder import RecorderNode
-        return self.add(RecorderNode(context=ctx, parameter_overrides=[
-            Parameter('output', value=args.record),
-            Parameter('overwrite', value=bool(args.overwrite)), *extra]))
+        return self.add(RecorderNode, [Parameter('output', value=args.record),
+                                       Parameter('overwrite', value=bool(args.overwrite)),
+                                       *extra])
 
 
-def _sensor_overrides(args) -> list:
-    from drill_twin.config import parse_set
-    from rclpy.parameter import Parameter
-    vals = {**parse_set(args.set), **parse_set(args.rig_set)}
-    return [Parameter(k, value=v) for k, v in vals.items() if k.startswith('sensors.')]
-
-
-def _analysis_node(ctx, sim_time: bool = False):
-    from rclpy.parameter import Parameter
-
+def _run_live(args, profile) -> dict:
     from drill_twin.nodes.analysis import AnalysisNode
-    overrides = [Parameter('use_sim_time', value=True)] if sim_time else []
-    return AnalysisNode(context=ctx, parameter_overrides=overrides)
+    from drill_twin.nodes.operator import OperatorNode, PerformanceMonitor
+    from drill_twin.nodes.rig import RigNode
+    from drill_twin.nodes.sensors import AccelerometerNode, StrainGaugeNode
+    from drill_twin.nodes.servo_drive import ServoDriveNode
+    from drill_twin.nodes.twin import TwinNode
+    with _Lab(args) as lab:
+        common = _overrides(args.set)
+        recorder = lab.recorder(args)
+        drive = lab.add(ServoDriveNode)
+        lab.add(RigNode, common + _overrides(args.rig_set))
+        sensors = _overrides(args.set, args.rig_set, prefix='sensors.')
+        lab.add(AccelerometerNode, sensors)
+        lab.add(StrainGaugeNode, sensors)
+        lab.add(TwinNode, common + _overrides(args.twin_set))
+        lab.add(AnalysisNode)
+        monitor = lab.add(PerformanceMonitor)
+        # let the recorder and every subscriber discover the publishers first
+        lab.spin(lambda: False, 1.5 if recorder else 0.5)
+        operator = lab.add(OperatorNode, profile=profile, duration=args.duration)
+        t0 = time.monotonic()
+        finished = lab.spin(lambda: operator.done, args.duration + 30.0)
+        lab.spin(lambda: False, 0.3)       # last messages in flight
+        return {'mode': 'live', 'finished': finished, 'wall_s': time.monotonic() - t0,
+                'commands': operator.commands_sent, 'drive_rejected': drive.rejected,
+                **monitor.summary(),
+                'recorded': dict(recorder.message_counts) if recorder else None,
+                'record': args.record}
 
 
 def _run_replay(args) -> dict:
-    import rclpy
     from rclpy.parameter import Parameter
 
-    from drill_twin.recording.summary import summary
-    from drill_twin.nodes.runtime import make_executor
+    from drill_twin.errors import RecordingError
+    from drill_twin.nodes.analysis import AnalysisNode
     from drill_twin.nodes.operator import PerformanceMonitor
     from drill_twin.nodes.replay import ReplayNode
     from drill_twin.nodes.twin import TwinNode
+    from drill_twin.recording.summary import summary
     info = summary(args.replay) if not os.path.isdir(args.replay) else {'topics': {}}
     if info['topics'] and '/drive/state' not in info['topics']:
-        from drill_twin.errors import RecordingError
         raise RecordingError(f'{args.replay}: no /drive/state topic: the twin needs the '
                              'measured drive speed')
-    ctx = _context(args)
-    lab = None
     sim = Parameter('use_sim_time', value=True)
-    try:
-        lab = _Composition(make_executor(args.executor, context=ctx))
-        executor, add = lab.executor, lab.add
-        recorder = lab.recorder(ctx, args, sim,
+    with _Lab(args) as lab:
+        recorder = lab.recorder(args, sim,
                                 Parameter('exclude', Parameter.Type.STRING_ARRAY, ['/clock']))
-        add(TwinNode(context=ctx, parameter_overrides=[sim] + _overrides(args.set)
-                     + _overrides(args.twin_set)))
-        monitor = add(PerformanceMonitor(prefixes=('twin',), context=ctx,
-                                         parameter_overrides=[sim]))
-        add(_analysis_node(ctx, sim_time=True))
-        replay = add(ReplayNode(context=ctx, parameter_overrides=[
+        lab.add(TwinNode, [sim] + _overrides(args.set) + _overrides(args.twin_set))
+        monitor = lab.add(PerformanceMonitor, [sim], prefixes=('twin',))
+        lab.add(AnalysisNode, [sim])
+        replay = lab.add(ReplayNode, [
             Parameter('file', value=str(args.replay)), Parameter('clock', value=True),
             Parameter('rate', value=float(args.rate)),
-            Parameter('topics', Parameter.Type.STRING_ARRAY, list(MEASURED_TOPICS))]))
-        _spin(executor, lambda: False, 1.5)
+            Parameter('topics', Parameter.Type.STRING_ARRAY, list(MEASURED_TOPICS))])
+        lab.spin(lambda: False, 1.5)
         t0 = time.monotonic()
         replay.start()
-        finished = _spin(executor, replay.finished.is_set,
-                         (replay.replayer.end_ns - replay.replayer.start_ns) * 1e-9
-                         / args.rate + 60.0)
-        _spin(executor, lambda: False, 0.5)
+        finished = lab.spin(replay.finished.is_set,
+                            (replay.replayer.end_ns - replay.replayer.start_ns) * 1e-9
+                            / args.rate + 60.0)
+        lab.spin(lambda: False, 0.5)
         if replay.error:
             raise replay.error
         return {'mode': 'replay', 'finished': finished, 'wall_s': time.monotonic() - t0,
@@ -261,10 +237,6 @@ def _run_replay(args) -> dict:
                 'lateness': replay.replayer.stats.lateness_summary(), **monitor.summary(),
                 'recorded': dict(recorder.message_counts) if recorder else None,
                 'record': args.record}
-    finally:
-        if lab is not None:
-            lab.shutdown()
-        rclpy.try_shutdown(context=ctx)
 
 
 def _print_result(r: dict) -> None:

@@ -42,6 +42,3 @@ def main(argv: list[str] | None = None) -> int:
 
 if __name__ == '__main__':
     sys.exit(main())
-
-
-__all__ = ['main', 'build_parser', 'SUBCOMMANDS']

@@ -68,7 +68,3 @@ def positive_float(text: str) -> float:
     if not math.isfinite(v) or v <= 0:
         raise argparse.ArgumentTypeError(f'{text!r} must be a positive number')
     return v
-
-
-__all__ = ['add_config_options', 'add_speed_options', 'config_from_args', 'profile_from_args',
-           'positive_float']

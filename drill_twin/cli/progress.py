@@ -68,6 +68,3 @@ def warnings_as_lines(prog: str) -> Iterator[None]:
         yield
     finally:
         warnings.showwarning = previous
-
-
-__all__ = ['ProgressBar', 'warnings_as_lines']

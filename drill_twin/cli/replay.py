@@ -49,41 +49,36 @@ def replay_parameters(args: argparse.Namespace) -> list:
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
-    from drill_twin.cli.progress import warnings_as_lines
-    with warnings_as_lines('drill-twin replay'):
-        return _replay(args)
-
-
-def _replay(args: argparse.Namespace) -> int:
     import rclpy
     from rclpy.signals import SignalHandlerOptions
-    from drill_twin.cli.progress import ProgressBar
+    from drill_twin.cli.progress import ProgressBar, warnings_as_lines
     from drill_twin.nodes.runtime import close_nodes, make_executor, spin_until
     from drill_twin.nodes.replay import ReplayNode
-    context = rclpy.Context()
-    rclpy.init(context=context, signal_handler_options=SignalHandlerOptions.NO)
-    node = executor = None
-    try:
-        node = ReplayNode(context=context, parameter_overrides=replay_parameters(args))
-        executor = make_executor('events', context=context)
-        executor.add_node(node)
-        node.start()
-        with ProgressBar(100, 'replay', '%', disable=args.no_progress) as bar:
-            def finished() -> bool:
-                bar.update_to(int(100 * node.replayer.progress))
-                return node.finished.is_set()
-            try:
-                spin_until(executor, finished, slice_s=0.2)
-            except KeyboardInterrupt:
-                pass
-        stats = node.replayer.stats
-        late = stats.lateness_summary()
-        print(f'replayed {sum(stats.published.values())} messages on '
-              f'{len(stats.published)} topics in {stats.wall_s:.2f} s; schedule lateness '
-              f'median {late["median_ms"]:.3f} ms, p99 {late["p99_ms"]:.2f} ms')
-        if node.error:
-            raise node.error
-        return 0
-    finally:
-        close_nodes([node] if node else [], executor)
-        rclpy.try_shutdown(context=context)
+    with warnings_as_lines('drill-twin replay'):
+        context = rclpy.Context()
+        rclpy.init(context=context, signal_handler_options=SignalHandlerOptions.NO)
+        node = executor = None
+        try:
+            node = ReplayNode(context=context, parameter_overrides=replay_parameters(args))
+            executor = make_executor('events', context=context)
+            executor.add_node(node)
+            node.start()
+            with ProgressBar(100, 'replay', '%', disable=args.no_progress) as bar:
+                def finished() -> bool:
+                    bar.update_to(int(100 * node.replayer.progress))
+                    return node.finished.is_set()
+                try:
+                    spin_until(executor, finished, slice_s=0.2)
+                except KeyboardInterrupt:
+                    pass
+            stats = node.replayer.stats
+            late = stats.lateness_summary()
+            print(f'replayed {sum(stats.published.values())} messages on '
+                  f'{len(stats.published)} topics in {stats.wall_s:.2f} s; schedule '
+                  f'lateness median {late["median_ms"]:.3f} ms, p99 {late["p99_ms"]:.2f} ms')
+            if node.error:
+                raise node.error
+            return 0
+        finally:
+            close_nodes([node] if node else [], executor)
+            rclpy.try_shutdown(context=context)

@@ -86,6 +86,3 @@ def print_recording_summary(path: str) -> None:
     for topic, t in info['topics'].items():
         rate = f'{t["rate_hz"]:.1f}' if t.get('rate_hz') else '-'
         print(f'{topic:<22} {t["type"]:<32} {t["count"]:>8} {rate:>9}')
-
-
-__all__ = ['add_parser', 'cmd_simulate', 'simulate_to_file', 'print_recording_summary']

@@ -29,8 +29,6 @@ from drill_twin.nodes.qos import reliable, STATE_QOS
 from drill_twin.nodes.runtime import run_nodes
 from drill_twin.nodes.parameters import NodeParameters
 
-__all__ = ['AnalysisNode', 'main', 'format_value']
-
 _LEVELS = {OK: DiagnosticStatus.OK, WARN: DiagnosticStatus.WARN, ERROR: DiagnosticStatus.ERROR}
 #: Subscriptions: BEST_EFFORT is compatible with reliable and best-effort publishers
 #: alike (a real DAQ driver may offer sensor-data QoS); a lost sample is bridged by the
@@ -43,9 +41,7 @@ STATUS_NAME = 'drill_twin/analysis'
 
 def format_value(value: Any) -> str:
     """KeyValue text of a metric: integers as such, floats with 9 significant digits."""
-    if isinstance(value, bool) or isinstance(value, str):
-        return str(value)
-    if isinstance(value, int):
+    if isinstance(value, (str, int)):  # bool included
         return str(value)
     value = float(value)
     return 'nan' if math.isnan(value) else f'{value:.9g}'
@@ -70,12 +66,9 @@ class AnalysisNode(Node):
         input sample, same stamp and frame_id as the input. Causal, hence delayed
         (15.9 ms group delay for the default 3rd order 20 Hz at 1 kHz).
     analysis/psd : std_msgs/Float64MultiArray, every ``period``
-        A row-major matrix, ``layout.dim[0]`` = rows (``label`` = the comma-separated
-        row names ``frequency_hz,rig_accel_x,rig_accel_y,twin_accel_x,twin_accel_y,
-        truth_x,truth_y,twin_state_x,twin_state_y``), ``layout.dim[1]`` = frequency bins
-        (label ``bins``). Row 0: frequency, Hz, up to ``psd_max_frequency``; then the
-        Welch PSDs of the last ``window`` s: filtered accelerations in (m/s^2)^2/Hz,
-        positions in m^2/Hz; NaN rows for streams without data.
+        Row 0 the frequency (Hz, up to ``psd_max_frequency``), then the Welch PSDs of the
+        last ``window`` s, accelerations in (m/s^2)^2/Hz, positions in m^2/Hz (rows
+        ``PSD_ROWS``; layout: docs/design.md, "/analysis/psd and /analysis/metrics").
     analysis/metrics : diagnostic_msgs/DiagnosticArray, every ``period``
         One status ``drill_twin/analysis/metrics`` whose KeyValues are the metrics of
         :meth:`drill_twin.analysis.live.LiveAnalyzer.analyse` (unit in the key:
@@ -101,8 +94,7 @@ class AnalysisNode(Node):
     sample_rate : float, Hz (0 = estimated from the first samples), [0, 100000]
     psd_max_frequency : float, Hz (50.0), (0, 100000]
 
-    Out-of-range values are refused at start-up (exit status 2) and by set_parameters
-    (``successful=False``, the reason names the key, the value and the range).
+    Out-of-range values are refused at start-up (exit status 2) and by set_parameters.
     """
 
     def __init__(self, node_name: str = 'analysis', **kwargs: Any) -> None:
@@ -142,7 +134,6 @@ class AnalysisNode(Node):
             f'Hz; PSD and metrics every {self.settings.period:g} s over the last '
             f'{self.settings.window:g} s')
 
-    # -- parameters -------------------------------------------------------------------------
     def _check_cutoff(self, params: list) -> SetParametersResult:
         """Refuse a cut-off at or above half the measured sample rate."""
         fs = self.core.stream_rate()
@@ -161,7 +152,6 @@ class AnalysisNode(Node):
             self.destroy_timer(self._timer)
             self._timer = self.create_timer(self.settings.period, self.tick)
 
-    # -- input ------------------------------------------------------------------------------
     def _accel_cb(self, name: str):
         pub = self._filtered_pubs[name]
         add = self.core.add_accel
@@ -169,9 +159,7 @@ class AnalysisNode(Node):
 
         def callback(msg: Imu) -> None:
             acc = msg.linear_acceleration
-            frame = msg.header.frame_id
-            if self._frames.get(name) != frame:
-                self._frames[name] = frame
+            frame = self._frames[name] = msg.header.frame_id
             out = add(name, stamp_to_ns(msg.header.stamp), acc.x, acc.y)
             if out:
                 vec.header.frame_id = frame
@@ -202,7 +190,6 @@ class AnalysisNode(Node):
             speed = math.nan
         self.core.add_drive_speed(stamp_to_ns(msg.header.stamp), speed)
 
-    # -- periodic analysis ------------------------------------------------------------------
     def tick(self) -> AnalysisResult:
         """Analyse the window and publish PSD, metrics and status; returns the result."""
         try:
@@ -250,7 +237,6 @@ def psd_message(result: AnalysisResult) -> Float64MultiArray:
     msg.layout.dim = [
         MultiArrayDimension(label=','.join(PSD_ROWS), size=rows, stride=rows * bins),
         MultiArrayDimension(label='bins', size=bins, stride=bins)]
-    msg.layout.data_offset = 0
     msg.data = mat.ravel().tolist()
     return msg
 

@@ -1,66 +1,21 @@
 """Common base of the rig and the twin: a :class:`Model` paced by the node clock.
 
-Both follow the drive's *measured* motion from ``/drive/state`` (prescribed-drive mode
-of the model), so the rig and the twin are driven symmetrically and, given the same
-parameters, compute the same trajectory.
+Both follow the drive's *measured* motion from ``/drive/state`` (prescribed-drive mode),
+so with the same parameters they compute the same trajectory. The pacing, drive-stream,
+catch-up and divergence policies and the performance values are in docs/design.md,
+"Real-time operation"; what the code adds to them:
 
-Pacing. A timer at ``tick_rate`` advances the model in blocks of whole samples on a
-grid aligned to the epoch (sample k at round(k * 1e9 / ``sensors.rate``) ns, in exact
-integer arithmetic), so every node using the same rate shares the same sample times. A
-block ends at the newest drive sample (never extrapolated: the speed at each sample time
-is the linear interpolation between drive samples, which makes it deterministic and
-identical in the rig and the twin) and never after the node clock (wall time, or
-``/clock`` with ``use_sim_time``). If the drive goes silent for ``drive_timeout`` s the
-model runs on to the clock holding the last speed (0 if none was ever received), so a rig
-without a drive stays at rest instead of stalling.
-
-Catch-up policy (the process was stopped, the machine overloaded, a tick overran): a
-backlog up to ``max_backlog`` s is caught up, at most ``CATCHUP_BLOCKS`` blocks per tick
-(so catching up runs at up to 5x real time while each tick stays short and the nodes
-sharing the executor -- the drive among them -- keep their timing). A backlog beyond
-``max_backlog`` is skipped, not replayed: the model state is kept, its time jumps to one
-block before the horizon, the output stamps show the gap, and the skip is counted
-(``backlog_skips``) and logged. A tick whose compute exceeds the tick period counts as an
-overrun (``overruns``). Both counters are cumulative.
-
-Drive-stream policy (``/drive/state`` is an input from another process: trust nothing).
-A message without a ``top_drive`` joint (wrong or missing names) or with too short
-position/velocity arrays, a non-finite angle or speed, a speed beyond 100 rad/s (the top
-of ``drive.max_speed``'s allowed range: no allowed drive turns faster), a duplicate or
-out-of-order stamp, and a stamp more than ``drive_timeout`` ahead of the node clock are
-dropped and counted by reason (``drive_dropped_<reason>``); an unstamped message (stamp
-0) takes the receive time. Nothing is invented for a dropped sample: the speed is
-interpolated between the accepted samples around it. A gap shorter than
-``drive_timeout`` makes the model wait at the newest sample (the latency grows, then the
-gap is interpolated); a longer one switches to holding the last speed (WARN, counted as
-``drive_stale_events``). ``drive_interval_worst_s`` is the longest gap of the window.
-
-Divergence policy. After every block the outputs are checked: a non-finite value, or a
-rotor centre further than ``RUNAWAY_CLEARANCES`` radial clearances from the stator axis
-(physically impossible: the stator wall is at one clearance), counts as a divergence, and
-so does an arithmetic error raised by the compiled kernel (numba raises
-ZeroDivisionError where NumPy would give inf, e.g. for degenerate but in-range masses). The
-block is discarded (nothing of it is published), the model is re-initialised *at rest*
--- rotor centred, untwisted, turning with the drive at the drive angle and speed of the
-last good sample -- and the block is integrated again from there (once; if that fails
-too, the next tick retries). Each divergence is counted (``diverged``), logged as an
-error and makes the next diagnostics status ERROR. Parameters that cannot run in real
-time at all are refused up front: ``solver.dt`` must not need more than
-``MAX_RK4_STEPS_PER_S`` RK4 steps per second of model time.
-
-Tick rate 50 Hz (20 samples a block at 1 kHz): the CPU / latency trade-off measured with
-``bench/bench_nodes.py`` is in ``bench/README.md``. The latency floor (~10 ms) is the
-drive's 100 Hz state period, which the model never runs ahead of.
-
-Performance (``<prefix>/performance``, diagnostic_msgs/DiagnosticArray, 1 Hz): level
-ERROR after a divergence in the window, WARN while the drive is stale, while falling
-behind, or after drive samples were dropped or backlog skipped in the window, else OK.
-Values: real-time factor (model s per clock s over the last second), compute speed-up
-(model s per wall-clock s spent inside the ticks, publishing included), worst and mean
-output latency (clock time minus the stamp of the newest sample, after each tick), worst
-tick compute time, backlog (clock minus model time), overruns, backlog skips,
-divergences, drive samples dropped (total and by reason), drive stale events, longest
-drive-sample interval, drive speed and drive status.
+* sample k of the grid is at round(k * 1e9 / ``sensors.rate``) ns, in exact integer
+  arithmetic; without a drive the model runs on to the clock at 0 rad/s after
+  ``drive_timeout``;
+* an unstamped ``/drive/state`` (stamp 0) takes the receive time; nothing is invented for
+  a dropped sample (the speed is interpolated between the accepted ones);
+* catching up runs at most ``CATCHUP_BLOCKS`` blocks per tick, so the nodes sharing the
+  executor keep their timing; a skipped backlog keeps the state and moves its time to one
+  block before the horizon; a tick whose compute exceeds the tick period is an overrun;
+* a diverged block is integrated once more after the re-initialisation at rest (if that
+  fails too, the next tick retries); a ``solver.dt`` needing more than
+  ``MAX_RK4_STEPS_PER_S`` RK4 steps per model second is refused up front.
 """
 from __future__ import annotations
 
@@ -170,7 +125,6 @@ class ModelNode(Node):
         self.create_timer(self.tick_period, self.tick)
         self.create_timer(1.0, self._publish_performance)
 
-    # -- parameters -----------------------------------------------------------------------
     def _check_params(self, values: Mapping[str, Any]) -> str | None:
         """Node-level rules (see the module docstring); subclasses add theirs."""
         rate, dt = values['sensors.rate'], values['solver.dt']
@@ -188,7 +142,6 @@ class ModelNode(Node):
         self.model.reconfigure(self.cfg)
         self.get_logger().info(f'parameters updated: {changed}')
 
-    # -- drive ----------------------------------------------------------------------------
     def _on_drive(self, msg: JointState) -> None:
         names = list(msg.name)
         if DRIVE_JOINT not in names:
@@ -247,11 +200,16 @@ class ModelNode(Node):
         return np.array([self.sample_time(k) for k in range(k_from, k_to + 1)],
                         dtype=np.int64)
 
+    def _track_at(self, k: int) -> tuple[float, float]:
+        """Drive angle (rad) and speed (rad/s) of the track at grid sample ``k`` (0 without)."""
+        if not len(self.track):
+            return 0.0, 0.0
+        t_ns = self.sample_time(k)
+        return self.track.phi_at(t_ns), float(self.track.omega_at(np.array([t_ns]))[0])
+
     def _start(self, k: int) -> None:
         """(Re)start the model at grid sample ``k`` from the configured initial state."""
-        t_ns = self.sample_time(k)
-        omega = float(self.track.omega_at(np.array([t_ns]))[0]) if len(self.track) else 0.0
-        phi = self.track.phi_at(t_ns) if len(self.track) else 0.0
+        phi, omega = self._track_at(k)
         self.model.reset(omega0=omega, angle=phi)
         self._started = True
         self._k = k
@@ -262,7 +220,6 @@ class ModelNode(Node):
         response.message = f'{self.prefix} model restarts from its initial state'
         return response
 
-    # -- divergence -----------------------------------------------------------------------
     def _runaway(self, out: Outputs) -> str | None:
         """None if the block is sound, else what is wrong with it."""
         if not np.isfinite(out.data).all():
@@ -278,10 +235,7 @@ class ModelNode(Node):
         """Drive angle and speed of the model state, or of the track if not finite."""
         phi, omega = self.model.drive_angle, self.model.drive_speed
         if not (math.isfinite(phi) and math.isfinite(omega)):
-            t_ns = self.sample_time(self._k)
-            phi = self.track.phi_at(t_ns) if len(self.track) else 0.0
-            omega = float(self.track.omega_at(np.array([t_ns]))[0]) if len(self.track) \
-                else 0.0
+            return self._track_at(self._k)
         return phi, omega
 
     def _advance(self, n: int, omega: np.ndarray) -> Outputs | None:
@@ -310,7 +264,6 @@ class ModelNode(Node):
             before = self._drive_before()
         return None
 
-    # -- pacing ---------------------------------------------------------------------------
     def tick(self) -> None:
         """Integrate the samples that are due (catch-up policy: module docstring), publish."""
         now = self.get_clock().now().nanoseconds
@@ -375,9 +328,8 @@ class ModelNode(Node):
         """Publish one block of samples (``times_ns``: int64 stamps). Subclasses override."""
         raise NotImplementedError
 
-    # -- performance ----------------------------------------------------------------------
     def performance(self) -> dict[str, float]:
-        """Current window's figures (see the module docstring)."""
+        """Current window's figures (docs/design.md, "Real-time operation")."""
         st = self.stats
         now = self.get_clock().now().nanoseconds
         elapsed = (now - st.window_start_ns) / NS_PER_S if st.window_start_ns else 0.0
@@ -436,7 +388,3 @@ class ModelNode(Node):
         self._perf_pub.publish(msg)
         self.last_performance = perf
         self.last_status = status
-
-
-__all__ = ['ModelNode', 'MODEL_EXTRAS', 'RUNAWAY_CLEARANCES', 'CATCHUP_BLOCKS',
-           'MAX_RK4_STEPS_PER_S', 'DRIVE_SPEED_BOUND', 'DROP_REASONS']

@@ -40,11 +40,6 @@ class OperatorNode(Node):
         self._pending = None
         self._timer = self.create_timer(1.0 / command_rate, self._tick)
 
-    @property
-    def elapsed(self) -> float:
-        """Seconds since the profile started (0 before)."""
-        return 0.0 if self._t0 is None else time.monotonic() - self._t0
-
     def _tick(self) -> None:
         if self.done:
             return
@@ -59,7 +54,7 @@ class OperatorNode(Node):
                     self._t0 = time.monotonic()
                     self.get_logger().info('drive enabled; profile started')
             return
-        t = self.elapsed
+        t = time.monotonic() - self._t0
         if t >= self.duration:
             self.finish()
             return

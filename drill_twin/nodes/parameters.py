@@ -1,20 +1,12 @@
 """ROS parameters declared from the configuration contract (:mod:`drill_twin.config`).
 
-:class:`NodeParameters` declares a node's parameters -- any set of config sections plus
-node-specific ones, all described by :func:`drill_twin.config.param_metadata` -- with a
-``ParameterDescriptor`` (description with unit and range, ``FloatingPointRange`` /
-``IntegerRange``, allowed strings, read-only where a change needs a restart).
-``--ros-args -p key:=value`` and ``--params-file`` work as for any node. Values are
-checked by rclpy against the descriptor, then by the config dataclasses (open bounds,
-cross-field rules such as ``unbalance.radius < rotor.diameter/2``) and a node-level
-``check``. A refused ``set_parameters`` returns ``successful=False`` and a reason naming
-the key, the value and the allowed range; the node keeps its old values.
-
-Every refusal names its key: a pre-set callback refuses, in the contract's words, what
-rclpy would word without the key (a wrong ROS type, unsetting a fixed-type parameter) or
-as ``Invalid access to undeclared parameter(s): []`` (an undeclared key). With
-``lock_time_source`` a running node refuses to switch ``use_sim_time`` (its sample grid,
-stamps and control loop are tied to one time base).
+:class:`NodeParameters` declares a node's parameters -- config sections plus node-specific
+ones, all described by :func:`drill_twin.config.param_metadata` -- with descriptors (unit,
+range, allowed strings, read-only), checks values with rclpy, the config dataclasses
+(cross-field rules included) and a node-level ``check``, and refuses a bad
+``set_parameters`` with a reason naming the key, the value and the allowed range (also
+where rclpy's own refusal would not name the key). With ``lock_time_source`` a running
+node refuses to switch ``use_sim_time``.
 """
 from __future__ import annotations
 
@@ -95,12 +87,9 @@ def check_parameter(key: str, value: Any, md: Mapping[str, Any], default: Any) -
 def rclpy_overrides(node: Node) -> dict[str, Parameter]:
     """The node's start-up overrides (``-p``, ``--params-file``, ``parameter_overrides``).
 
-    The one place that touches rclpy internals: rclpy 7.1 has no public accessor for
-    them, and ``declare_parameters`` takes an override as it is, so a YAML integer for a
-    double key (``torsional_stiffness: 2``) would be refused as a wrong type, and a value
-    out of range in words that do not give the range, before the contract could coerce
-    the one or name key, value and range for the other. The mapping is rclpy's own
-    (changes to it are what ``declare_parameters`` then reads).
+    rclpy's own mapping (it has no public accessor): ``declare_parameters`` reads it as it
+    is, so the contract coerces a YAML integer for a double and names an out-of-range key
+    here first.
     """
     return node._parameter_overrides  # noqa: SLF001 - see the docstring
 
@@ -169,7 +158,6 @@ class NodeParameters:
         node.add_on_set_parameters_callback(self._on_set)
         node.add_post_set_parameters_callback(self._post_set)
 
-    # -- access ---------------------------------------------------------------------------
     def __getitem__(self, key: str) -> Any:
         return self.values[key]
 
@@ -179,7 +167,6 @@ class NodeParameters:
             if self._full else _partial_config(self._sections, self.values,
                                                self._config_keys)
 
-    # -- validation -----------------------------------------------------------------------
     def validate(self, values: Mapping[str, Any]) -> str | None:
         """None if ``values`` (all keys) are acceptable, else the reason."""
         try:
@@ -201,14 +188,12 @@ class NodeParameters:
         return {k: check_parameter(k, v, self._specs[k][1], self._specs[k][0])
                 for k, v in values.items()}
 
-    # -- the set-parameters callbacks -----------------------------------------------------
     def _pre_set(self, params: list[Parameter]) -> list[Parameter]:
         """Refuse, naming the key, what rclpy would refuse without naming it.
 
-        An undeclared key raises ParameterNotDeclaredException with its name (the
-        parameter services turn it into the refusal reason). A wrong type or an unset is
-        replaced by the parameter's current value, which rclpy's checks pass, and
-        :meth:`_on_set` refuses the update with the reason kept here.
+        An undeclared key raises ParameterNotDeclaredException with its name; a wrong type
+        or an unset becomes the current value, and :meth:`_on_set` refuses it with the
+        reason kept here.
         """
         self._refusal = None
         if not all(isinstance(p, Parameter) for p in params):
@@ -286,10 +271,7 @@ class NodeParameters:
                 self._node.get_logger().error(f'applying {sorted(changed)} failed: {exc}')
 
     def _coerce_overrides(self) -> None:
-        """Check start-up overrides; let ``key: 2`` set a double (YAML ints are common).
-
-        Raises ConfigError naming the key, the value and the allowed range.
-        """
+        """Check start-up overrides (ConfigError); let ``key: 2`` set a double."""
         overrides = rclpy_overrides(self._node)
         for key, (default, md) in self._specs.items():
             p = overrides.get(key)
@@ -325,6 +307,3 @@ class ConfigView:
         defaults = Config()
         for name in SECTION_TYPES:
             setattr(self, name, sections.get(name, getattr(defaults, name)))
-
-
-__all__ = ['NodeParameters', 'ConfigView', 'check_parameter', 'descriptor', 'rclpy_overrides']

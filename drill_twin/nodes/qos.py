@@ -1,14 +1,9 @@
 """QoS of the nodes, and rclpy ``QoSProfile`` <-> :class:`drill_twin.contract.qos.QosOffer`.
 
-Every publisher *offers* RELIABLE / VOLATILE / KEEP_LAST. A reliable offer is compatible
-with both kinds of subscriber -- the recorder asks for reliable and records what was
-offered, a plotting tool may ask for best effort -- while a best-effort offer would lock
-lossless consumers out. KEEP_LAST (never KEEP_ALL) keeps a slow subscriber from blocking
-the real-time publishers. Depths hold at least half a second of data, so a subscriber can
-stall that long without losing samples (figures: ``bench/README.md``).
-
-The rosbag2 ``offered_qos_profiles`` YAML is written and read only through
-:mod:`drill_twin.contract.qos`; this module converts the rclpy side.
+Every publisher offers RELIABLE / VOLATILE / KEEP_LAST, with depths of at least half a
+second of data (docs/design.md, "QoS"). The rosbag2 ``offered_qos_profiles`` YAML is
+written and read only through :mod:`drill_twin.contract.qos`; this module converts the
+rclpy side.
 """
 from __future__ import annotations
 
@@ -35,8 +30,7 @@ def reliable(depth: int) -> QoSProfile:
 def stream_qos(rate_hz: float) -> QoSProfile:
     """Per-sample sensor streams (/rig/truth, /rig/accel, /twin/...): ~2 s of samples.
 
-    2 s, not 0.5 s: the fault-injection bench saw a recorder on a loaded machine lose
-    10-80 consecutive samples when DDS resends came after a 0.5 s history had moved on.
+    2 s: a recorder on a loaded machine needs DDS resends a 0.5 s history no longer holds.
     """
     return reliable(min(10000, max(10, int(rate_hz * 2.0))))
 
@@ -104,7 +98,3 @@ def subscription_qos(profiles: list, depth: int) -> QoSProfile:
         history=HistoryPolicy.KEEP_LAST, depth=depth,
         reliability=ReliabilityPolicy.RELIABLE if is_reliable else ReliabilityPolicy.BEST_EFFORT,
         durability=DurabilityPolicy.TRANSIENT_LOCAL if latched else DurabilityPolicy.VOLATILE)
-
-
-__all__ = ['COMMAND_QOS', 'STATE_QOS', 'offer_from_profile', 'offered_qos_yaml',
-           'profile_from_offer', 'qos_from_offer', 'reliable', 'stream_qos', 'subscription_qos']

@@ -1,71 +1,20 @@
 """Live MCAP recorder: raw (serialised) subscriptions written as they arrive.
 
 RecorderNode records every discovered topic (default) or a selection to a ROS 2 MCAP file
-through :class:`drill_twin.recording.writer.McapRecorder` (profile ``ros2``, ``cdr`` messages,
-``ros2msg`` schemas with the full dependency text, zstd/lz4 chunks, summary and indexes,
-``offered_qos_profiles`` per channel; DESIGN.md section 4).
+through :class:`drill_twin.recording.writer.McapRecorder` (docs/design.md, "Recording
+format"). It subscribes with each topic's own type and ``raw=True`` (payloads are never
+deserialised) and publishes nothing.
 
-Topics
-------
-Subscribes to every topic it selects, with the topic's own type (resolved by name,
-``pkg/msg/Type`` -> ``pkg.msg.Type``) and ``raw=True``, so payloads are never deserialised.
-Publishes nothing (apart from rclpy's own ``/rosout`` and ``/parameter_events``).
-
-Parameters
-----------
-output : str
-    Path of the ``.mcap`` file (required).
-overwrite : bool
-    Replace an existing file (default False: an existing file is refused).
-topics : str[]
-    Record only these topics (default empty: every topic that is not hidden).
-exclude : str[]
-    Never record these topics (default empty).
-flush_interval : float
-    Close and flush the open chunk at least this often, in s (default 1.0): a crash or
-    SIGKILL loses at most this much data.
-compression : str
-    ``zstd`` (default), ``lz4`` or ``none``.
-discovery_period : float
-    Graph polling period, in s (default 0.5); new topics are joined as they appear.
-queue_depth : int
-    KEEP_LAST depth of every subscription (default 1000, 1 s of a 1 kHz stream), so a
-    burst or a stall of the executor does not drop samples.
-
-Times and QoS
--------------
-* log time = receive time: the node clock (ns) when the callback runs. With
-  ``use_sim_time`` false the node clock is the system clock and ``time.time_ns()`` is used
-  directly (cheaper); with ``use_sim_time`` true, ``Clock.now()`` (read at start-up).
-* publish time = the publisher's *source timestamp*: rclpy (Jazzy) exposes it in the
-  message-info dict of a two-argument callback (``source_timestamp``, with
-  ``received_timestamp`` and ``publication_sequence_number``); the receive time is used
-  when it is missing. The sequence field is the publication sequence number mod 2**32.
-* rclpy 7.1's ``EventsExecutor`` calls message-info callbacks with one ``(msg, info)``
-  tuple instead of two arguments; the callback here accepts both forms.
-* Offered QoS: ``get_publishers_info_by_topic`` at subscription time, stored as the
-  rosbag2 ``offered_qos_profiles`` YAML (one profile per publisher; DDS does not
-  propagate history/depth, so they read ``unknown``/0 exactly as rosbag2 stores them).
-  The subscription is RELIABLE if every publisher is reliable, else BEST_EFFORT;
-  TRANSIENT_LOCAL if every publisher is, else VOLATILE; KEEP_LAST ``queue_depth``.
-  A topic is joined only once it has a publisher (its QoS is unknown before). A publisher
-  that appears later with an offer the subscription cannot match is warned about once.
-* Non-embedded types (``/rosout``, ``/parameter_events``...) get their full definition
+* log time = receive time: the node clock when the callback runs (``time.time_ns()``
+  without ``use_sim_time``, else ``Clock.now()``); publish time = the publisher's source
+  timestamp from the message info (the receive time if missing); sequence = the
+  publication sequence number mod 2**32.
+* Each publisher's offered QoS is stored as rosbag2's ``offered_qos_profiles`` (history
+  and depth read ``unknown``/0: DDS does not propagate them). The subscription is RELIABLE
+  (TRANSIENT_LOCAL) only if every publisher is, KEEP_LAST ``queue_depth``. A topic is
+  joined once it has a publisher; a later publisher it cannot match is warned about once.
+* Non-embedded types (``/rosout``, ``/parameter_events``...) take their full definition
   from the installed ``share/<pkg>/msg/*.msg`` files (ament index, then the wheel prefix).
-
-Executor (``--executor``, default ``events``), measured with ``bench/bench_recorder.py``
-on this 2-CPU machine, 10 s runs, recorder in its own process, RELIABLE publishers:
-
-=========  ==============================  ===============================
-executor   7 x 1 kHz + 100 Hz (7.1 k/s)     8 x 2 kHz (16 k/s)
-=========  ==============================  ===============================
-events     0 lost, 0.13 CPU-s/s             0 lost, 0.29 CPU-s/s
-single     0 lost, 0.57 CPU-s/s             10 % lost, 0.91 CPU-s/s
-multi      87 % lost, 1.07 CPU-s/s          --
-=========  ==============================  ===============================
-
-EventsExecutor also recorded 24 k msg/s (8 x 3 kHz) without loss at 0.38 CPU-s/s, and
-composed with the publisher in one process 7.1 k msg/s at 0.24 CPU-s/s (both nodes).
 """
 from __future__ import annotations
 
@@ -94,12 +43,8 @@ from drill_twin.nodes.parameters import NodeParameters
 from drill_twin.nodes.qos import offered_qos_yaml, subscription_qos
 from drill_twin.nodes.runtime import run_nodes
 
-__all__ = ['RecorderNode', 'installed_definition', 'main']
-
 _U32_MASK = 0xFFFFFFFF
 
-
-# ------------------------------------------------------------------ type definitions
 
 def _share_dirs(pkg: str) -> list[Path]:
     """Candidate ``share/<pkg>`` directories: the ament index, then the wheel's prefix."""
@@ -179,8 +124,6 @@ class _RawCallback:
             self.node._write_failed(self.topic, exc)
 
 
-# ------------------------------------------------------------------------------ node
-
 #: the recorder's parameters (all read-only: they take effect at start-up)
 RECORDER_PARAMETERS = {
     'output': ('', param_metadata('-', desc='MCAP file to write (required)', read_only=True)),
@@ -205,10 +148,12 @@ class RecorderNode(Node):
     """Record ROS 2 topics to an MCAP file, serialised bytes as received.
 
     Subscribes (raw) to every selected topic, joining new ones every
-    ``discovery_period`` s; publishes nothing. Parameters: ``output`` (str, required),
-    ``overwrite`` (bool, False), ``topics`` (str[], all), ``exclude`` (str[]),
-    ``flush_interval`` (s, 1.0), ``compression`` (zstd | lz4 | none), ``discovery_period``
-    (s, 0.5), ``queue_depth`` (1000). See the module docstring for times and QoS.
+    ``discovery_period`` s; publishes nothing. Parameters (read-only): ``output`` (str,
+    required), ``overwrite`` (bool, False: an existing file is refused), ``topics`` (str[],
+    empty: every non-hidden topic), ``exclude`` (str[]), ``flush_interval`` (s, 1.0: a
+    crash loses at most this much), ``compression`` (zstd | lz4 | none),
+    ``discovery_period`` (s, 0.5), ``queue_depth`` (KEEP_LAST depth, 1000: 1 s at 1 kHz).
+    See the module docstring for times and QoS.
 
     Raises
     ------
@@ -264,7 +209,6 @@ class RecorderNode(Node):
                                                   clock=steady)
         self.discover()
 
-    # -- selection and discovery ---------------------------------------------------------
     def _selected(self, topic: str) -> bool:
         if topic in self._exclude:
             return False
@@ -355,7 +299,6 @@ class RecorderNode(Node):
                             'appeared after the subscription was made; its messages are not '
                             'recorded (restart the recorder to include it)')
 
-    # -- writing -------------------------------------------------------------------------
     def _write_failed(self, topic: str, exc: Exception) -> None:
         if not self._closed:
             self._warn_once(f'{topic}#write', f'{topic}: message not written: {exc}')
@@ -417,15 +360,11 @@ class RecorderNode(Node):
         super().destroy_node()
 
 
-# ------------------------------------------------------------------------------ main
-
 def main(args: Optional[list] = None) -> int:
     """``recorder`` executable: record until SIGINT/SIGTERM, finish the file, return 0.
 
-    Runs through the package's shared runner (``nodes/runtime.run_nodes``): option
-    ``--executor {events,single,multi}`` (default ``events``, the recorder's choice from
-    ``bench/bench_recorder.py``), SIGINT/SIGTERM stop the spin and :meth:`RecorderNode.close`
-    finishes the file while the context is still valid; a bad parameter or an output that
+    Runs through :func:`~drill_twin.nodes.runtime.run_nodes` (``--executor``, default
+    ``events``: the cheapest, ``bench/README.md``); a bad parameter or an output that
     cannot be created prints one line and returns 2.
     """
     return run_nodes([RecorderNode], args, prog='recorder')

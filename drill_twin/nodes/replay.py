@@ -7,30 +7,12 @@ stored in the file where present (``offered_qos_profiles``), on the schedule of 
 times (or header stamps); optionally ``/clock`` (rosgraph_msgs/Clock) so that nodes with
 ``use_sim_time`` follow the recording.
 
-Parameters
-----------
-file (string, required)
-    A ``.mcap`` file or a rosbag2 bag directory.
-rate (double, (0, 1000], default 1.0)
-    Playback speed factor.
-loop (bool, default false)
-    Start again at the end.
-start_offset (double, s, default 0.0), duration (double, s, 0 = to the end)
-    Window of the recording to play.
-topics, exclude (string arrays; empty = all / none)
-    Recorded topic names to include / leave out.
-remap (string array of 'FROM:=TO')
-    Publish a recorded topic under another name.
-clock (bool, default false), clock_period (double, s, default 0.01)
-    Publish ``/clock`` with the recording time every ``clock_period`` wall seconds.
-timing (string, 'log' or 'stamp', default 'log')
-    Schedule by log (receive) time or by header stamp.
-start_paused (bool, default false)
-
-Services
---------
-/replay/pause (std_srvs/SetBool)
-    data=true pauses, data=false resumes.
+Parameters (read-only, :data:`REPLAY_PARAMETERS`): ``file`` (required: a ``.mcap`` file or
+a rosbag2 bag directory), ``rate`` (speed factor), ``loop``, ``start_offset`` and
+``duration`` (s; 0 = to the end), ``topics`` / ``exclude`` (recorded names; empty = all /
+none), ``remap`` ('FROM:=TO'), ``clock`` and ``clock_period`` (s of wall time), ``timing``
+('log' or 'stamp'), ``start_paused``. Service ``/replay/pause`` (std_srvs/SetBool):
+data=true pauses, data=false resumes.
 """
 from __future__ import annotations
 
@@ -38,9 +20,7 @@ import sys
 import threading
 from typing import Optional
 
-import rclpy
 from rclpy.node import Node
-from rclpy.signals import SignalHandlerOptions
 from rosgraph_msgs.msg import Clock
 from std_srvs.srv import SetBool
 
@@ -51,6 +31,7 @@ from drill_twin.contract.stamps import set_stamp
 from drill_twin.nodes.messages import message_class
 from drill_twin.nodes.qos import qos_from_offer, reliable
 from drill_twin.nodes.parameters import NodeParameters
+from drill_twin.nodes.runtime import run_nodes
 
 
 #: the replay node's parameters (all read-only: they take effect at start-up)
@@ -116,7 +97,7 @@ class ReplayNode(Node):
             + (', loop' if options.loop else '') + (', /clock' if self._clock_pub else ''))
 
     def start(self) -> None:
-        """Begin publishing (call once the node is in an executor)."""
+        """Begin publishing (from a thread of its own)."""
         self._thread.start()
 
     def _run(self) -> None:
@@ -159,30 +140,19 @@ class ReplayNode(Node):
 
 
 def main(args: Optional[list] = None) -> int:
-    """``ros2 run drill_twin replay --ros-args -p file:=FILE``; ends when the replay ends."""
-    import signal
+    """``ros2 run drill_twin replay --ros-args -p file:=FILE``; ends when the replay ends.
 
-    from drill_twin.nodes.runtime import close_nodes, make_executor, spin_until
-    argv = list(sys.argv if args is None else args)
-    rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO)
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
-    node = None
-    executor = None
-    try:
-        node = ReplayNode()
-        executor = make_executor('events')
-        executor.add_node(node)
-        node.start()
-        spin_until(executor, lambda: stop.is_set() or node.finished.is_set(), slice_s=0.2)
-        return 1 if node.error else 0
-    except DrillTwinError as exc:
-        print(f'replay: {exc}', file=sys.stderr)
-        return 2
-    finally:
-        close_nodes([node] if node else [], executor)
-        rclpy.try_shutdown()
+    Exit status as :func:`~drill_twin.nodes.runtime.run_nodes`, and 1 if the replay failed.
+    """
+    made: list[ReplayNode] = []
+
+    def replay() -> ReplayNode:
+        made.append(ReplayNode())
+        made[0].start()
+        return made[0]
+
+    rc = run_nodes([replay], args, prog='replay', until=lambda: made[0].finished.is_set())
+    return 1 if rc == 0 and made and made[0].error else rc
 
 
 if __name__ == '__main__':

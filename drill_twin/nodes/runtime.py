@@ -55,7 +55,7 @@ def spin_until(executor, until: Callable[[], bool] | None = None,
     until : callable, optional
         Condition checked between slices; None spins until ``timeout`` or shutdown.
     timeout : float, optional
-        Longest spin, s (None: no limit).
+        Longest spin, s (None: no limit; 0: one pass over the ready work).
     slice_s : float
         Longest single ``spin_until_future_complete``, s.
 
@@ -70,17 +70,18 @@ def spin_until(executor, until: Callable[[], bool] | None = None,
     context = executor.context
     while not done() and context.ok():
         left = slice_s if deadline is None else min(slice_s, deadline - time.monotonic())
+        executor.spin_until_future_complete(never, timeout_sec=max(left, 0.0))
         if left <= 0:
             break
-        executor.spin_until_future_complete(never, timeout_sec=left)
     return bool(done())
 
 
 def run_nodes(factories: Sequence[Callable[[], Node]], args: list[str] | None = None,
-              prog: str = 'drill_twin') -> int:
+              prog: str = 'drill_twin', until: Callable[[], bool] | None = None) -> int:
     """The body of every node's ``main``: init, build nodes, spin, safe shutdown.
 
-    Non-ROS option: ``--executor {events,single,multi}`` (default events).
+    Non-ROS option: ``--executor {events,single,multi}`` (default events). The spin also
+    ends when ``until()`` holds (checked between slices).
 
     Shutdown, whatever ends the spin -- SIGINT, SIGTERM, an external context shutdown or
     an exception escaping a callback (every executor re-raises it from its spin) -- runs
@@ -105,9 +106,7 @@ def run_nodes(factories: Sequence[Callable[[], Node]], args: list[str] | None = 
     def on_signal(*_) -> None:
         (abort if stop.is_set() else stop).set()
 
-    previous = {}
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        previous[sig] = signal.signal(sig, on_signal)
+    previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
     nodes: list[Node] = []
     executor = None
     rc = 0
@@ -123,7 +122,7 @@ def run_nodes(factories: Sequence[Callable[[], Node]], args: list[str] | None = 
             print(f'{prog}: {exc}', file=sys.stderr)
             rc = 2
         else:
-            spin_until(executor, stop.is_set, slice_s=0.2)
+            spin_until(executor, lambda: stop.is_set() or bool(until and until()), slice_s=0.2)
     except ExternalShutdownException:
         pass
     except Exception:  # noqa: BLE001 - a failed callback: stop safely, report, exit 1
@@ -168,7 +167,3 @@ def close_nodes(nodes: Iterable[Node], executor=None) -> None:
         executor.shutdown()
     for node in nodes:
         node.destroy_node()
-
-
-__all__ = ['EXECUTORS', 'DEFAULT_EXECUTOR', 'make_executor', 'spin_until', 'run_nodes',
-           'stop_nodes', 'close_nodes']

@@ -13,11 +13,9 @@ Safety behaviour, in one place:
 * speed and acceleration limits hold whatever it is sent: the setpoint is rate limited,
   the first-order motor cannot accelerate faster than its reference (model/drive.py);
 * command watchdog, *on by default* (3 s): the drive ramps to zero when no command has
-  been accepted for ``watchdog_timeout`` s. A drive that keeps turning after the process
-  commanding it died is the hazard; the price is that commanders re-send their setpoint
-  (the lab's operator does at 10 Hz, config/lab.yaml tightens the timeout to 1 s;
-  ``ros2 topic pub`` re-sends at 1 Hz by default, which 3 s tolerates with two losses).
-  ``watchdog_timeout:=0.0`` switches it off, deliberately;
+  been accepted for ``watchdog_timeout`` s (a drive turning on after its commander died
+  is the hazard), so commanders re-send their setpoint (the lab's operator at 10 Hz;
+  ``ros2 topic pub`` at 1 Hz, which 3 s tolerates with two losses); 0 switches it off;
 * the e-stop latches until ``drive/reset``; reset leaves the drive disabled;
 * shutdown (SIGINT, SIGTERM, an exception escaping a callback, see
   :func:`drill_twin.nodes.runtime.run_nodes`) is a controlled stop: disable, ramp to zero
@@ -67,12 +65,8 @@ DRIVE_EXTRAS = {
 class ServoDriveNode(Node):
     """The drive: a :class:`~drill_twin.model.drive.DriveController` behind ROS interfaces.
 
-    Starts disabled (unless ``enabled_on_start``). Refused commands (non-finite, beyond
-    ``drive.max_speed``, while disabled or e-stopped) are logged as warnings (throttled to
-    one per second, with the running count) and counted in ``rejected``; the drive state is
-    unchanged. :meth:`controlled_stop` ramps the drive to rest (the executables call it on
-    shutdown); :meth:`close` then disables it, halts the motor if it still turns and
-    publishes a final state with zero speed.
+    Safety behaviour: module docstring. Refused commands are logged (throttled to one a
+    second, with the running count) and counted in ``rejected``.
 
     Subscribes
     ----------
@@ -156,7 +150,6 @@ class ServoDriveNode(Node):
         if 'watchdog_timeout' in changed and v['watchdog_timeout'] == 0.0:
             self.get_logger().warning('command watchdog switched OFF')
 
-    # -- inputs ---------------------------------------------------------------------------
     def _on_command(self, msg: Float64) -> None:
         try:
             self.controller.command(msg.data)
@@ -204,7 +197,6 @@ class ServoDriveNode(Node):
         self.get_logger().info(response.message)
         return response
 
-    # -- output ---------------------------------------------------------------------------
     def _tick(self) -> None:
         now = self.get_clock().now().nanoseconds
         dt = 0.0 if self._last_ns is None else max(0.0, (now - self._last_ns) / 1e9)
@@ -214,11 +206,12 @@ class ServoDriveNode(Node):
             self.get_logger().warning(
                 f'no command for {self.controller.watchdog_timeout:g} s: watchdog -> 0 rad/s')
         self._watchdog_reported = self.controller.watchdog_tripped
-        fresh = now - self._effort_ns < EFFORT_TIMEOUT_NS
-        self._publish(now, phi, omega, self.effort if fresh else 0.0)
+        self._publish(now, phi, omega)
 
-    def _publish(self, t_ns: int, phi: float, omega: float, effort: float) -> None:
-        self._state.publish_one(t_ns, (phi, omega, effort))
+    def _publish(self, t_ns: int, phi: float, omega: float) -> None:
+        """Publish the drive state; the effort is 0 once the rig's bus is stale."""
+        fresh = t_ns - self._effort_ns < EFFORT_TIMEOUT_NS
+        self._state.publish_one(t_ns, (phi, omega, self.effort if fresh else 0.0))
 
     def _stamp_after_last(self, min_step_ns: int = 1) -> int:
         """Node-clock time, but never before the last published stamp + ``min_step_ns``."""
@@ -261,9 +254,7 @@ class ServoDriveNode(Node):
                 now = self._stamp_after_last(period_ns)
                 dt = 0.0 if self._last_ns is None else (now - self._last_ns) / 1e9
                 self._last_ns = now
-                phi, omega = self.controller.step(dt)
-                fresh = now - self._effort_ns < EFFORT_TIMEOUT_NS
-                self._publish(now, phi, omega, self.effort if fresh else 0.0)
+                self._publish(now, *self.controller.step(dt))
         except Exception as exc:  # noqa: BLE001 - the stop must end in close()'s halt
             self.get_logger().error(f'controlled stop failed ({exc!r}): halting the drive')
             return False
@@ -291,7 +282,7 @@ class ServoDriveNode(Node):
             wait_ns = self._last_ns + period_ns - self.get_clock().now().nanoseconds
             if 0 < wait_ns <= period_ns:
                 time.sleep(wait_ns / 1e9)
-        self._publish(self._stamp_after_last(), self.controller.phi, 0.0, 0.0)
+        self._state.publish_one(self._stamp_after_last(), (self.controller.phi, 0.0, 0.0))
         # the context is shut down right after close(): wait (bounded) until every
         # reliable subscriber has the zero state (bench/fault_injection.py saw it lost)
         try:

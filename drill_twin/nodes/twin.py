@@ -20,8 +20,6 @@ from drill_twin.nodes.runtime import run_nodes
 
 #: twin topics written from the model outputs (``Column.source`` in the contract)
 MODEL_TOPICS = ('/twin/state', '/twin/mud_force', '/twin/contact_force')
-
-
 #: the lowest non-zero twin publish rate, Hz
 MIN_PUBLISH_RATE = 0.01
 
@@ -74,12 +72,8 @@ class TwinNode(ModelNode):
     twin/contact_force : geometry_msgs/WrenchStamped
         Stator contact force, force.x/.y in N; torque.z = friction torque on the rotor N*m.
     twin/performance : diagnostic_msgs/DiagnosticArray, 1 Hz
-        real_time_factor, compute_speedup, latency_worst_s, latency_mean_s,
-        tick_compute_worst_s, backlog_s, overruns, backlog_skips, diverged, drive_dropped
-        (and drive_dropped_<reason>), drive_stale_events, drive_interval_worst_s,
-        drive_speed_rad_s, drive_stale; level ERROR after a divergence, WARN on a stale
-        drive, dropped drive samples, backlog skips or falling behind (policies:
-        :mod:`drill_twin.nodes.model_node`).
+        Level ERROR after a divergence, WARN on a stale drive, dropped drive samples,
+        backlog skips or falling behind; the values of :meth:`ModelNode.performance`.
     Services: twin/reset (std_srvs/Trigger) restarts the model at the current drive state.
 
     Parameters
