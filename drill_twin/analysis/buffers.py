@@ -117,11 +117,9 @@ class SampleBuffer:
             self._x[:keep] = self._x[cut:n]
             self._len = keep
             return keep
-        size = 2 * self._t.shape[0]
+        size = 2 * self._t.shape[0]          # rows past n are never read
         self._t = np.resize(self._t, size)
-        x = np.empty((size, self.n_channels))
-        x[:n] = self._x[:n]
-        self._x = x
+        self._x = np.resize(self._x, (size, self.n_channels))
         return n
 
     def view(self, span_ns: Optional[int] = None) -> tuple[np.ndarray, np.ndarray]:
@@ -219,10 +217,9 @@ class FilteredStream:
                 if self.error is not None:
                     self._pending.clear()
                 return []
-            ts = [t for t, _ in self._pending]
-            ys = self._lp.process(np.array([v for _, v in self._pending]))
+            ts, vs = zip(*self._pending)
             self._pending.clear()
-            out = list(zip(ts, ys))
+            out = list(zip(ts, self._lp.process(np.array(vs))))
             for t, y in out:
                 self.filtered.append(t, y)
             return out

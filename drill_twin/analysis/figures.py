@@ -220,13 +220,10 @@ _PSD_ROWS = (
     ('|mud force| (N$^2$/Hz)', ('mud_force',)),
 )
 _PSD_STYLE = {
-    'disp_x': dict(color=XY_COLOURS[0], label='x'),
-    'disp_y': dict(color=XY_COLOURS[1], label='y'),
+    **{f'{q}_{a}': dict(color=XY_COLOURS[k], label=a) for q in ('disp', 'accel')
+       for k, a in enumerate('xy')},
+    **{f'twin_{q}_x': dict(color='tab:green', label='twin x') for q in ('disp', 'accel')},
     'disp_int_x': dict(color='k', ls=':', label='x from accelerometer'),
-    'twin_disp_x': dict(color='tab:green', label='twin x'),
-    'accel_x': dict(color=XY_COLOURS[0], label='x'),
-    'accel_y': dict(color=XY_COLOURS[1], label='y'),
-    'twin_accel_x': dict(color='tab:green', label='twin x'),
     'torque': dict(color='tab:purple', label=None),
     'mud_force': dict(color='tab:brown', label=None),
 }

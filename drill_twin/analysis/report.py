@@ -230,14 +230,12 @@ def write_report(out_dir: os.PathLike | str, runs: Sequence[RunAnalysis], *,
     Returns
     -------
     dict
-        The summary document (as written to ``summary.json``) with ``files``: the paths
-        written.
+        The summary document as written, with ``files``: the paths written.
 
     Raises
     ------
     AnalysisError
-        ``out_dir`` exists and is not a directory, or cannot be created; no or more than
-        two runs.
+        ``out_dir`` is not a directory or cannot be created; not one or two runs.
     """
     if not 1 <= len(runs) <= 2:
         raise AnalysisError(f'write_report takes one or two runs, got {len(runs)}')
@@ -263,8 +261,7 @@ def format_text_summary(doc: dict[str, Any]) -> str:
     lines = []
     for r in doc['runs']:
         d, o, fo = r['drive'], r.get('orbit', {}), r.get('forces', {})
-        sig = r['signals']
-        disp = sig.get('disp_x', {})
+        disp = r['signals'].get('disp_x', {})
         lines.append(f'{r["label"]}: analysed {r["window"]["analysis_start_s"]:.1f}-'
                      f'{r["window"]["analysis_end_s"]:.1f} s (skipped '
                      f'{r["window"]["skip_s"]:.1f} s)')

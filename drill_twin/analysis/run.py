@@ -77,22 +77,17 @@ class AnalysisSettings:
 
 @dataclass
 class Series:
-    """One filtered signal over the whole window, with the analysis span marked.
-
-    ``t_s`` in s from the recording start; ``y`` filtered (zero phase), in ``unit``;
-    ``raw`` the unfiltered samples on the same grid; ``span`` the boolean mask of the
-    analysis span.
-    """
+    """One filtered signal over the whole window, with the analysis span marked."""
 
     name: str
     label: str
     unit: str
     source: str
-    t_s: np.ndarray
-    y: np.ndarray
-    raw: np.ndarray
-    span: np.ndarray
-    fs: float
+    t_s: np.ndarray       # s from the recording start
+    y: np.ndarray         # filtered (zero phase), in unit
+    raw: np.ndarray       # unfiltered, same grid
+    span: np.ndarray      # boolean mask of the analysis span
+    fs: float             # Hz
     filtered: bool = True
 
     @property

@@ -29,9 +29,9 @@ def design_lowpass(fs: float, cutoff: float = 20.0, order: int = 3) -> FloatArra
     fs : float
         Sampling rate in Hz, > 0.
     cutoff : float, optional
-        -3 dB frequency in Hz, ``0 < cutoff < fs/2``. The paper uses 20 Hz.
+        -3 dB frequency in Hz, ``0 < cutoff < fs/2`` (paper: 20 Hz).
     order : int, optional
-        Filter order, 1..10 (paper: 3, i.e. 18 dB/octave roll-off).
+        Filter order, 1..10 (paper: 3).
 
     Returns
     -------
@@ -121,19 +121,17 @@ class StreamingLowpass:
         Parameters
         ----------
         block : array_like, shape (n,) or (n, n_channels)
-            Next ``n`` samples (same unit as the output), time on axis 0. A 1-D block is
-            a single-channel stream; ``n`` may be 0.
+            Next ``n`` samples, time on axis 0 (1-D: one channel; ``n`` may be 0).
 
         Returns
         -------
-        ndarray, same shape as ``block``
+        ndarray, same shape and unit as ``block``
             Filtered samples.
 
         Raises
         ------
         AnalysisError
-            If the block holds NaN/inf (the state is left untouched) or its channel
-            count differs from the stream's.
+            NaN/inf in the block (state left untouched) or another channel count.
         """
         try:
             arr = np.asarray(block, dtype=np.float64)
@@ -209,11 +207,9 @@ def zero_phase_lowpass(x: ArrayLike, fs: float, cutoff: float = 20.0,
                        order: int = 3) -> FloatArray:
     """Zero-phase Butterworth low-pass of a whole record (offline only).
 
-    Runs the filter of :func:`design_lowpass` forwards and backwards
-    (:func:`scipy.signal.sosfiltfilt`, odd extension at the ends). The result has no
-    delay but is non-causal: it needs the whole record and must not be used on live
-    data. The magnitude response is ``|H|**2``: -6 dB (not -3 dB) at ``cutoff`` and
-    twice the roll-off (36 dB/octave for order 3).
+    The filter of :func:`design_lowpass` forwards and backwards
+    (:func:`scipy.signal.sosfiltfilt`): no delay, but non-causal (not for live data); the
+    magnitude is ``|H|**2``, -6 dB at ``cutoff`` with twice the roll-off.
 
     Parameters
     ----------

@@ -99,19 +99,16 @@ def orbit_metrics(x: ArrayLike, y: ArrayLike, *, fs: float | None = None,
         raise AnalysisError(f'x and y must have the same length, got {n} and {ya.size}')
     if fs is not None and t is not None:
         raise AnalysisError('give either fs or t, not both')
-    duration = math.nan
     tt = None
     if fs is not None:
         tt = np.arange(n) / check_fs(fs)
-        duration = float(tt[-1])
     elif t is not None:
-        ta = check_signal(t, 't', min_samples=3, max_ndim=1)
-        if ta.size != n:
-            raise AnalysisError(f't must have the same length as x ({n}), got {ta.size}')
-        if np.any(np.diff(ta) <= 0):
+        tt = check_signal(t, 't', min_samples=3, max_ndim=1)
+        if tt.size != n:
+            raise AnalysisError(f't must have the same length as x ({n}), got {tt.size}')
+        if np.any(np.diff(tt) <= 0):
             raise AnalysisError('t must be strictly increasing (s)')
-        tt = ta
-        duration = float(ta[-1] - ta[0])
+    duration = math.nan if tt is None else float(tt[-1] - tt[0])
 
     r = np.hypot(xa, ya)
     # The mean over a part turn is biased, so once the whirl is established centre and

@@ -132,9 +132,8 @@ def spectrogram(x: ArrayLike, fs: float, *, nperseg: int | None = None,
                 ) -> tuple[FloatArray, FloatArray, FloatArray]:
     """Short-time PSD for speed ramps (wraps :func:`scipy.signal.spectrogram`).
 
-    Defaults: Hann segments of ``SPECTROGRAM_SEGMENT_S`` = 4 s (0.25 Hz bins; shorter
-    records use one segment of the whole record) with 75 % overlap, i.e. one column
-    per second, density scaling.
+    Defaults: Hann segments of ``SPECTROGRAM_SEGMENT_S`` (or the whole record if shorter)
+    with 75 % overlap, density scaling.
 
     Parameters
     ----------
@@ -177,14 +176,12 @@ def find_peaks_spectrum(f: ArrayLike, P: ArrayLike, n: int = 5,
         Peaks below this frequency (Hz) are ignored (DC and drift).
     interpolate : bool, optional
         Refine each peak with a parabola through the log-power of the peak bin and its
-        neighbours (exact for a Gaussian main lobe; typically within a few hundredths
-        of a bin for a Hann window).
+        neighbours (exact for a Gaussian main lobe).
 
     Returns
     -------
     list of (float, float)
-        ``(frequency in Hz, PSD value in unit**2/Hz)``, strongest first. End bins are
-        never reported (they are not local maxima).
+        ``(frequency in Hz, PSD in unit**2/Hz)``, strongest first (never an end bin).
     """
     f_a, p_a = check_spectrum(f, P)
     if p_a.ndim != 1:
@@ -213,8 +210,8 @@ def synchronous_ratio(f: ArrayLike, P: ArrayLike, f_sync: float, *,
                       floor: float = LOW_FREQUENCY_FLOOR_HZ) -> Any:
     """Share of the power that lies at the synchronous (1x) frequency.
 
-    ``power(|f - f_sync| <= half_width) / power(f > floor)``, both as ``sum(P * df)``.
-    1 for a pure 1x response, near 0 when other dynamics dominate (paper, 100 rpm).
+    ``power(|f - f_sync| <= half_width) / power(f > floor)``, both as ``sum(P * df)``:
+    1 for a pure 1x response, near 0 when other dynamics dominate.
 
     Parameters
     ----------
@@ -223,9 +220,8 @@ def synchronous_ratio(f: ArrayLike, P: ArrayLike, f_sync: float, *,
     f_sync : float
         Synchronous frequency in Hz (drive speed / 2 pi).
     half_width : float, optional
-        Half-width of the 1x band in Hz. Default ``max(3 * df, 0.1 * f_sync)``: three
-        bins hold > 99.9 % of a Hann-windowed tone wherever it falls between bins, and
-        10 % of f_sync tolerates drive-speed wander.
+        Half-width of the 1x band in Hz. Default ``max(3 * df, 0.1 * f_sync)``: all of a
+        Hann-windowed tone, with room for drive-speed wander.
     floor : float, optional
         Bins at or below this frequency (Hz) are left out of the total (DC, drift).
 

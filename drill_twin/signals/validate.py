@@ -70,11 +70,8 @@ def check_signal(x: ArrayLike, name: str = 'x', min_samples: int = 1,
     """``x`` as a finite, real float64 array, time on axis 0, at least ``min_samples`` long."""
     try:
         arr = np.asarray(x)
-    except (TypeError, ValueError) as exc:
-        raise AnalysisError(f'{name} is not a numeric array: {exc}') from None
-    if np.iscomplexobj(arr):
-        raise AnalysisError(f'{name} must be real-valued, got dtype {arr.dtype}')
-    try:
+        if np.iscomplexobj(arr):
+            raise AnalysisError(f'{name} must be real-valued, got dtype {arr.dtype}')
         arr = arr.astype(np.float64, copy=False)
     except (TypeError, ValueError) as exc:
         raise AnalysisError(f'{name} is not a numeric array: {exc}') from None

@@ -71,8 +71,7 @@ def run_simulation(cfg: Config, duration: float, sink: Sink, *,
     Parameters
     ----------
     cfg : Config
-        Model and sensor parameters (``sensors.rate`` is the DAQ rate, Hz;
-        ``sensors.seed`` seeds the sensor noise).
+        Model and sensor parameters (``sensors.rate``: DAQ rate, Hz; ``sensors.seed``).
     duration : float
         Model time to simulate, in s.
     profile : SpeedProfile, optional

@@ -253,11 +253,7 @@ def run_sweep(base: Config, grid_keys: Sequence[str], cases: Iterable[dict[str, 
 
 
 def _dask_map(base_map, cases, settings, workers, scheduler):
-    try:
-        from dask.distributed import Client, LocalCluster, as_completed
-    except ImportError:  # pragma: no cover - dask is a declared dependency
-        raise DrillTwinError('parallel sweeps need dask[distributed]: pip install '
-                             '"dask[distributed]"') from None
+    from dask.distributed import Client, LocalCluster, as_completed
     cluster = None
     if scheduler:
         client = Client(scheduler)
