@@ -1,51 +1,33 @@
-"""Cost of ``drill-twin analyze`` on a 10-minute recording, against real time.
+"""Cost of ``drill-twin analyze`` on a 10-minute recording, per stage, against real time.
 
+Simulates the recording first (skipped with ``--recording``), then times load, analysis,
+figures and report (medians of ``--repeats``) and the decoder load path once.
 Run: ``python bench/bench_analyze.py [--duration 600] [--rpm 100] [--repeats 3]
-[--recording FILE.mcap]``. Simulates the recording first (``drill-twin simulate``, 1 kHz
-DAQ: ~3 million messages for 600 s; skipped with ``--recording``), then times, as the
-median of ``--repeats`` runs:
-
-* load: :func:`~drill_twin.recording.dataset.load_recording` (raw CDR fast path), and once the
-  decoder path (``fast=False``, every message through ``mcap_ros2``) for comparison;
-* analysis: :func:`~drill_twin.analysis.report.process` (filters, PSDs, integration, orbits);
-* figures: :func:`~drill_twin.analysis.figures.make_figures` (PNG, Agg);
-* report: ``summary.json`` and ``report.md``.
-
-"x real time" is the recording's duration divided by the cost.
+[--recording FILE.mcap]``. Figures: ``bench/README.md``.
 """
-import argparse
 import contextlib
 import io
 from pathlib import Path
 import statistics
-import sys
 import tempfile
-import time
 import warnings
 
-
-def _timed(fn):
-    t0 = time.perf_counter()
-    out = fn()
-    return out, time.perf_counter() - t0
+from common import arg_parser, timed
+from drill_twin.analysis.figures import make_figures
+from drill_twin.analysis.offline import process
+from drill_twin.analysis.report import write_report
+from drill_twin.cli.main import main as cli_main
+from drill_twin.recording.dataset import load_recording
+from drill_twin.recording.summary import summary
 
 
 def main(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = arg_parser(__doc__)
     parser.add_argument('--duration', type=float, default=600.0, help='s of model time')
     parser.add_argument('--rpm', type=float, default=100.0, help='drive speed, rpm')
     parser.add_argument('--repeats', type=int, default=3)
     parser.add_argument('--recording', help='use this MCAP file instead of simulating')
     args = parser.parse_args(argv)
-    try:
-        from drill_twin.cli.main import main as cli_main
-    except ImportError:                                  # run from a plain checkout
-        sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-        from drill_twin.cli.main import main as cli_main
-    from drill_twin.recording.dataset import load_recording
-    from drill_twin.analysis.figures import make_figures
-    from drill_twin.recording.summary import summary
-    from drill_twin.analysis.report import process, write_report
 
     warnings.simplefilter('ignore')
     with tempfile.TemporaryDirectory() as tmp:
@@ -53,7 +35,7 @@ def main(argv=None):
         if path is None:
             path = str(Path(tmp) / 'bench.mcap')
             with contextlib.redirect_stdout(io.StringIO()):
-                _, t_sim = _timed(lambda: cli_main([
+                _, t_sim = timed(lambda: cli_main([
                     'simulate', '--duration', f'{args.duration:g}', '--speed-rpm',
                     f'{args.rpm:g}', '--out', path, '--no-progress']))
             print(f'simulated {args.duration:g} s at {args.rpm:g} rpm in {t_sim:.1f} s')
@@ -65,16 +47,16 @@ def main(argv=None):
 
         times = {k: [] for k in ('load', 'analysis', 'figures', 'report', 'total')}
         for k in range(args.repeats):
-            rec, t_load = _timed(lambda: load_recording(path))
-            run, t_proc = _timed(lambda: process(rec))
+            rec, t_load = timed(lambda: load_recording(path))
+            run, t_proc = timed(lambda: process(rec))
             out = Path(tmp) / f'out{k}'
             out.mkdir()
-            _, t_fig = _timed(lambda: make_figures(out, [run]))
-            _, t_rep = _timed(lambda: write_report(out, [run], figures=False))
+            _, t_fig = timed(lambda: make_figures(out, [run]))
+            _, t_rep = timed(lambda: write_report(out, [run], figures=False))
             for key, value in zip(times, (t_load, t_proc, t_fig, t_rep,
                                           t_load + t_proc + t_fig + t_rep)):
                 times[key].append(value)
-        _, t_slow = _timed(lambda: load_recording(path, fast=False))
+        _, t_slow = timed(lambda: load_recording(path, fast=False))
 
         print(f'{"stage":<34}{"s":>9}{"x real time":>14}')
         for key, values in times.items():

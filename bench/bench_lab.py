@@ -1,26 +1,14 @@
-"""`drill-twin lab` at the default rates: delivery, recording, real time, CPU (one run).
+"""``drill-twin lab`` at the default rates: delivery, recording, real time, CPU (one run).
 
-Runs ``drill-twin lab --duration D --speed-rpm 100 --record FILE --no-report`` as a child
-process while this process subscribes (separately, EventsExecutor, reliable) to every
-per-sample topic and counts what it receives. Then, per topic, over the window of stamps
-that both this subscriber and the recorder saw:
-
-* expected: samples on the 1 ms DAQ grid in that window (what was published);
-* recorded: messages in the MCAP file; received: messages this subscriber got;
-* lost = expected - recorded (target 0).
-
-Also printed: the twin's and the rig's real-time factor and worst output latency (from
-their ``*/performance`` diagnostics in the recording) and the CPU time of the lab process
-per wall second (from its rusage).
-
-Run: ``python bench/bench_lab.py [--duration 60]``.
+Runs the lab as a child process while a separate subscriber counts every per-sample topic;
+per topic, over the stamps both saw: expected (1 ms grid), recorded, received, lost;
+the twin's and rig's real-time factor and worst latency; the lab's CPU per wall second.
+Run: ``python bench/bench_lab.py [--duration 60]``. Figures: ``bench/README.md``.
 """
 from __future__ import annotations
 
-import argparse
 import os
 import resource
-import subprocess
 import sys
 import tempfile
 import threading
@@ -29,31 +17,29 @@ from pathlib import Path
 
 import numpy as np
 
-PER_SAMPLE = {
-    '/rig/accel': ('sensor_msgs.msg', 'Imu'),
-    '/rig/torque': ('geometry_msgs.msg', 'WrenchStamped'),
-    '/rig/truth': ('sensor_msgs.msg', 'JointState'),
-    '/twin/state': ('sensor_msgs.msg', 'JointState'),
-    '/twin/accel': ('sensor_msgs.msg', 'Imu'),
-    '/twin/mud_force': ('geometry_msgs.msg', 'WrenchStamped'),
-    '/twin/contact_force': ('geometry_msgs.msg', 'WrenchStamped'),
-}
+from common import arg_parser, isolate_ros, run_cmd
+from drill_twin.contract import TOPICS
+from drill_twin.contract.stamps import stamp_to_ns
+
+#: the per-sample streams: every contract topic but the drive's
+PER_SAMPLE = {t: name for t, name in TOPICS.items() if not t.startswith('/drive/')}
 
 
 def _stamp(msg) -> int:
-    return msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+    return stamp_to_ns(msg.header.stamp)
 
 
 def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = arg_parser(__doc__)
     ap.add_argument('--duration', type=float, default=60.0)
     args = ap.parse_args()
-    os.environ.setdefault('ROS_DOMAIN_ID', str(150 + os.getpid() % 50))
-    os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+    isolate_ros(150, 50)
     import rclpy
     from rclpy.experimental import EventsExecutor
     from rclpy.qos import QoSProfile, ReliabilityPolicy
 
+    from drill_twin.nodes.messages import message_class
+    from drill_twin.nodes.runtime import spin_until
     from drill_twin.recording.reader import iter_messages
     from drill_twin.recording.summary import summary
 
@@ -64,34 +50,27 @@ def main() -> int:
     node = rclpy.create_node('bench_lab_counter', context=ctx)
     got: dict[str, list[int]] = {t: [] for t in PER_SAMPLE}
     qos = QoSProfile(depth=5000, reliability=ReliabilityPolicy.RELIABLE)
-    for topic, (mod, name) in PER_SAMPLE.items():
-        cls = getattr(__import__(mod, fromlist=[name]), name)
-        node.create_subscription(cls, topic, lambda m, t=topic: got[t].append(_stamp(m)), qos)
+    for topic, name in PER_SAMPLE.items():
+        node.create_subscription(message_class(name), topic,
+                                 lambda m, t=topic: got[t].append(_stamp(m)), qos)
     executor = EventsExecutor(context=ctx)
     executor.add_node(node)
     stop = threading.Event()
-
-    def spin() -> None:
-        from rclpy.task import Future
-        never = Future()
-        while not stop.is_set():
-            executor.spin_until_future_complete(never, timeout_sec=0.1)
-
-    th = threading.Thread(target=spin, daemon=True)
+    th = threading.Thread(target=spin_until, args=(executor, stop.is_set), daemon=True)
     th.start()
     cmd = [sys.executable, '-m', 'drill_twin.cli.main', 'lab', '--duration', str(args.duration),
            '--speed-rpm', '100', '--record', str(rec), '--no-report']
     t0 = time.monotonic()
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
-    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=args.duration + 120)
+    proc = run_cmd(cmd, timeout=args.duration + 120)
     wall = time.monotonic() - t0
     after = resource.getrusage(resource.RUSAGE_CHILDREN)
     stop.set()
     th.join(2)
     node.destroy_node()
     rclpy.try_shutdown(context=ctx)
-    if proc.returncode != 0:
-        print(proc.stdout[-2000:], proc.stderr[-2000:])
+    if proc.rc != 0:
+        print(proc.out[-2000:], proc.err[-2000:])
         return 1
     cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
     print(f'lab: {args.duration:g} s profile, {wall:.1f} s wall, CPU {cpu / wall:.2f} s/s '

@@ -1,54 +1,37 @@
-"""The live lab composed in one process, per executor: delivery, real-time, CPU (one run).
+"""The live lab composed in one process, per executor: delivery, real time, CPU (one run).
 
-For each executor (``events`` = rclpy.experimental.EventsExecutor, ``single``,
-``multi``) a child process composes servo_drive + rig + accelerometer + strain_gauge +
-twin in one executor, commands 100 rpm and runs ``--duration`` s. This process is the
-separate subscriber (an EventsExecutor node, like the recorder would be) and counts
-every message of every topic. Counted: messages whose stamp falls inside the measured
-window, on both sides, so discovery and shutdown do not blur the numbers.
-
-Printed per executor: messages/s published, delivered fraction per topic (subscriber
-QoS ``--sub-qos``), twin real-time factor (model s / wall s over the window), worst
-output latency and overruns, and the CPU time of the lab process per wall second.
-
-Run: ``python bench/bench_nodes.py [--duration 10] [--executors events,single,multi]
-[--sub-qos reliable|best_effort] [--tick-rate 50]``.
+Per executor (``events``, ``single``, ``multi``) a child process composes the drive, rig,
+sensors and twin at 100 rpm while this process subscribes and counts every topic over a
+window of stamps: messages/s, delivered fraction, twin real-time factor, worst latency,
+overruns, CPU. Run: ``python bench/bench_nodes.py [--duration 10]
+[--executors events,single,multi] [--sub-qos reliable|best_effort] [--tick-rate 50]``.
+Figures: ``bench/README.md``.
 """
 from __future__ import annotations
 
 import argparse
 import json
 import os
-import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
 
-TOPICS = {
-    'drive/state': 'sensor_msgs.msg:JointState',
-    'rig/samples': 'std_msgs.msg:Float64MultiArray',
-    'rig/truth': 'sensor_msgs.msg:JointState',
-    'rig/accel': 'sensor_msgs.msg:Imu',
-    'rig/torque': 'geometry_msgs.msg:WrenchStamped',
-    'twin/state': 'sensor_msgs.msg:JointState',
-    'twin/accel': 'sensor_msgs.msg:Imu',
-    'twin/mud_force': 'geometry_msgs.msg:WrenchStamped',
-    'twin/contact_force': 'geometry_msgs.msg:WrenchStamped',
-}
+from common import arg_parser, isolate_ros, popen
+from drill_twin.contract import SAMPLES_TOPIC, TOPICS as CONTRACT_TOPICS
+from drill_twin.contract.stamps import join_ns, stamp_to_ns
 
-
-def _msg_type(spec: str):
-    import importlib
-    mod, name = spec.split(':')
-    return getattr(importlib.import_module(mod), name)
+#: every contract topic the composed lab publishes, and the rig's sample blocks
+TOPICS = {t: name for t, name in CONTRACT_TOPICS.items() if t != '/drive/command'}
+TOPICS[SAMPLES_TOPIC.name] = SAMPLES_TOPIC.type
 
 
 def _stamp_of(topic: str, msg) -> int:
-    if topic == 'rig/samples':   # stamp of the block's first sample
-        return int(msg.data[0]) * 1_000_000_000 + int(msg.data[1])
-    s = msg.header.stamp
-    return s.sec * 1_000_000_000 + s.nanosec
+    if topic == SAMPLES_TOPIC.name:   # stamp of the block's first sample
+        from drill_twin.nodes.messages import sample_columns
+        sec, nsec = sample_columns(msg, ('t_sec', 't_nsec'))[0]
+        return join_ns(int(sec), int(nsec))
+    return stamp_to_ns(msg.header.stamp)
 
 
 # -- child: the composed lab -----------------------------------------------------------
@@ -56,10 +39,9 @@ def child(executor_kind: str, duration: float, out_path: str, tick_rate: float) 
     import rclpy
     from rclpy.context import Context
     from rclpy.parameter import Parameter
-    from rclpy.task import Future
     from std_msgs.msg import Float64
 
-    from drill_twin.nodes.runtime import close_nodes, make_executor
+    from drill_twin.nodes.runtime import close_nodes, make_executor, spin_until
     from drill_twin.nodes.rig import RigNode
     from drill_twin.nodes.sensors import AccelerometerNode, StrainGaugeNode
     from drill_twin.nodes.servo_drive import ServoDriveNode
@@ -87,7 +69,7 @@ def child(executor_kind: str, duration: float, out_path: str, tick_rate: float) 
     pubs = {}
     for node in nodes:
         for pub in node.publishers:
-            topic = pub.topic_name.lstrip('/')
+            topic = pub.topic_name
             if topic in TOPICS:
                 pub.publish = counting(topic, pub.publish)
                 pubs[topic] = pub
@@ -96,18 +78,12 @@ def child(executor_kind: str, duration: float, out_path: str, tick_rate: float) 
     ex = make_executor(executor_kind, ctx)
     for node in nodes + [helper]:
         ex.add_node(node)
-    never = Future()
 
     def spin(seconds):
-        end = time.monotonic() + seconds
-        while time.monotonic() < end:
-            ex.spin_until_future_complete(never, timeout_sec=min(0.2, end - time.monotonic()))
+        spin_until(ex, timeout=seconds, slice_s=0.2)
 
-    deadline = time.monotonic() + 15
-    while time.monotonic() < deadline and not (
-            all(p.get_subscription_count() > 0 for p in pubs.values())
-            and cmd.get_subscription_count() > 0):
-        spin(0.1)
+    spin_until(ex, lambda: all(p.get_subscription_count() > 0 for p in pubs.values())
+               and cmd.get_subscription_count() > 0, timeout=15.0)
     cmd.publish(Float64(data=10.472))
     spin(2.0)  # run-up under way, discovery settled
     clock = helper.get_clock()
@@ -143,7 +119,8 @@ def measure(executor_kind: str, duration: float, sub_qos: str, tick_rate: float)
     from rclpy.context import Context
     from rclpy.qos import QoSProfile, ReliabilityPolicy
 
-    from drill_twin.nodes.runtime import make_executor
+    from drill_twin.nodes.messages import message_class
+    from drill_twin.nodes.runtime import make_executor, spin_until
 
     ctx = Context()
     rclpy.init(context=ctx)
@@ -152,22 +129,19 @@ def measure(executor_kind: str, duration: float, sub_qos: str, tick_rate: float)
     stamps: dict[str, list[int]] = {t: [] for t in TOPICS}
     for topic, spec in TOPICS.items():
         node.create_subscription(
-            _msg_type(spec), topic,
+            message_class(spec), topic,
             lambda m, t=topic: stamps[t].append(_stamp_of(t, m)),
             QoSProfile(depth=1000, reliability=rel))
     ex = make_executor('events', ctx)
     ex.add_node(node)
-    from rclpy.task import Future
-    never = Future()
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / 'child.json'
-        proc = subprocess.Popen([sys.executable, __file__, '--child', executor_kind,
-                                 '--duration', str(duration), '--out', str(out),
-                                 '--tick-rate', str(tick_rate)])
+        proc = popen([sys.executable, __file__, '--child', executor_kind,
+                      '--duration', str(duration), '--out', str(out),
+                      '--tick-rate', str(tick_rate)])
         c0 = time.process_time()
         w0 = time.monotonic()
-        while proc.poll() is None:
-            ex.spin_until_future_complete(never, timeout_sec=0.2)
+        spin_until(ex, lambda: proc.poll() is not None, slice_s=0.2)
         sub_cpu = (time.process_time() - c0) / (time.monotonic() - w0)
         if proc.returncode != 0 or not out.exists():
             raise SystemExit(f'lab child ({executor_kind}) failed: {proc.returncode}')
@@ -209,7 +183,7 @@ def report(results: list[dict], duration: float, sub_qos: str, tick_rate: float)
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split('\n')[0])
+    ap = arg_parser(__doc__)
     ap.add_argument('--duration', type=float, default=10.0, help='measured window, s')
     ap.add_argument('--executors', default='events,single,multi')
     ap.add_argument('--sub-qos', choices=('reliable', 'best_effort'), default='reliable')
@@ -220,8 +194,7 @@ def main() -> None:
     if args.child:
         child(args.child, args.duration, args.out, args.tick_rate)
         return
-    os.environ.setdefault('ROS_DOMAIN_ID', str(215 + os.getpid() % 17))  # a safe range
-    os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+    isolate_ros(215, 17)  # a safe range
     results = [measure(kind, args.duration, args.sub_qos, args.tick_rate)
                for kind in args.executors.split(',')]
     report(results, args.duration, args.sub_qos, args.tick_rate)

@@ -19,7 +19,7 @@ import sys
 import tempfile
 import time
 
-from common import arg_parser, forget, isolate_ros, msg_class, popen
+from common import arg_parser, forget, isolate_ros, popen
 from drill_twin.contract import TOPICS
 
 #: topic -> (type, rate factor): every contract topic the lab publishes
@@ -51,12 +51,14 @@ class Publisher:
 
     def __init__(self, node, rate: float, all_fast: bool) -> None:
         from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+        from drill_twin.nodes.messages import message_class
         qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=500,
                          reliability=ReliabilityPolicy.RELIABLE)
         self.rates = {t: rate * (1.0 if all_fast else f) for t, (_, f) in STREAMS.items()}
-        self.pubs = {t: node.create_publisher(msg_class(spec), t, qos)
+        self.pubs = {t: node.create_publisher(message_class(spec), t, qos)
                      for t, (spec, _) in STREAMS.items()}
-        self.msgs = {t: _message(msg_class(spec)) for t, (spec, _) in STREAMS.items()}
+        self.msgs = {t: _message(message_class(spec)) for t, (spec, _) in STREAMS.items()}
         self.sent = dict.fromkeys(STREAMS, 0)
         self.t0 = None
 

@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import argparse
 import atexit
-import importlib
 import importlib.util
 import os
 from pathlib import Path
@@ -54,12 +53,6 @@ def isolate_ros(first_domain: int, span: int) -> str:
     os.environ.setdefault('ROS_DOMAIN_ID', str(first_domain + os.getpid() % span))
     os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
     return os.environ['ROS_DOMAIN_ID']
-
-
-def msg_class(type_name: str) -> Any:
-    """``pkg/msg/Type`` -> the generated Python message class."""
-    pkg, kind, name = type_name.split('/')
-    return getattr(importlib.import_module(f'{pkg}.{kind}'), name)
 
 
 def wait_until(pred: Callable[[], bool], timeout: float, poll: float = 0.05) -> bool:

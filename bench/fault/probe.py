@@ -14,29 +14,20 @@ import threading
 import time
 from typing import Optional
 
-from common import msg_class, wait_until
+from common import wait_until
+from drill_twin.contract import SAMPLES_TOPIC, TOPICS as CONTRACT_TOPICS
 from drill_twin.contract.units import NS_PER_S as NS
 
-#: topic -> type; every one is counted by the script's node
-TOPICS = {
-    '/drive/command': 'std_msgs/msg/Float64',
-    '/drive/state': 'sensor_msgs/msg/JointState',
-    '/rig/truth': 'sensor_msgs/msg/JointState',
-    '/rig/samples': 'std_msgs/msg/Float64MultiArray',
-    '/rig/accel': 'sensor_msgs/msg/Imu',
-    '/rig/torque': 'geometry_msgs/msg/WrenchStamped',
-    '/rig/performance': 'diagnostic_msgs/msg/DiagnosticArray',
-    '/twin/state': 'sensor_msgs/msg/JointState',
-    '/twin/accel': 'sensor_msgs/msg/Imu',
-    '/twin/mud_force': 'geometry_msgs/msg/WrenchStamped',
-    '/twin/contact_force': 'geometry_msgs/msg/WrenchStamped',
-    '/twin/performance': 'diagnostic_msgs/msg/DiagnosticArray',
-    '/analysis/accel_filtered': 'geometry_msgs/msg/Vector3Stamped',
-    '/analysis/twin_accel_filtered': 'geometry_msgs/msg/Vector3Stamped',
-    '/analysis/psd': 'std_msgs/msg/Float64MultiArray',
-    '/analysis/metrics': 'diagnostic_msgs/msg/DiagnosticArray',
-    '/diagnostics': 'diagnostic_msgs/msg/DiagnosticArray',
-}
+#: topic -> type, every one counted by the probe: the contract, the rig's sample bus, and
+#: the nodes' performance, analysis and diagnostics outputs
+TOPICS = {**CONTRACT_TOPICS, SAMPLES_TOPIC.name: SAMPLES_TOPIC.type,
+          '/rig/performance': 'diagnostic_msgs/msg/DiagnosticArray',
+          '/twin/performance': 'diagnostic_msgs/msg/DiagnosticArray',
+          '/analysis/accel_filtered': 'geometry_msgs/msg/Vector3Stamped',
+          '/analysis/twin_accel_filtered': 'geometry_msgs/msg/Vector3Stamped',
+          '/analysis/psd': 'std_msgs/msg/Float64MultiArray',
+          '/analysis/metrics': 'diagnostic_msgs/msg/DiagnosticArray',
+          '/diagnostics': 'diagnostic_msgs/msg/DiagnosticArray'}
 NO_HEADER = {'/drive/command', '/rig/samples', '/analysis/psd'}
 
 
@@ -90,13 +81,14 @@ class Probe:
 
         from drill_twin.recording.cdr import header_stamp_ns
         from drill_twin.nodes.qos import COMMAND_QOS
+        from drill_twin.nodes.messages import message_class
         from drill_twin.nodes.runtime import make_executor
 
         self._rclpy = rclpy
         self.ctx = rclpy.Context()
         rclpy.init(context=self.ctx, signal_handler_options=SignalHandlerOptions.NO)
         self.node = rclpy.create_node('fault_injector', context=self.ctx)
-        self.types = {t: msg_class(name) for t, name in TOPICS.items()}
+        self.types = {t: message_class(name) for t, name in TOPICS.items()}
         self.logs = {t: TopicLog() for t in TOPICS}
         self.drive: list[tuple[int, float, float, int]] = []   # stamp, speed, effort, recv
         self.perf: dict[str, list[tuple[int, dict]]] = {'rig': [], 'twin': []}
