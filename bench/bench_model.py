@@ -17,6 +17,8 @@ from scipy.integrate import solve_ivp
 from common import arg_parser
 from drill_twin.config import Config
 from drill_twin.contract.units import RPM
+# the compiled right-hand side is what solve_ivp is handed: the package keeps it private to
+# model/, and only this comparison needs it outside
 from drill_twin.model import _numba_kernels as K
 from drill_twin.model import physics as P
 from drill_twin.model.rotor import Model
