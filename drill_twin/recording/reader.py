@@ -38,6 +38,8 @@ class Source:
                 f'cannot open recording {self.path!r}: {exc.strerror or exc}') from None
         #: why a finished file's summary is not used (None: sound, or no footer at all)
         self.damage: Optional[str] = None
+        #: compression of each complete chunk record :func:`scan` passed ('none' if unset)
+        self.chunks: list[str] = []
         try:
             self.size = os.fstat(self.file.fileno()).st_size
             self._check_header()
@@ -140,6 +142,10 @@ def scan(src: Source) -> Iterator[Any]:
             return
         body = f.read(length)
         start, pos = pos, pos + 9 + length
+        if opcode == Opcode.CHUNK and length >= 32:  # times, size, crc, compression length
+            (n,) = struct.unpack_from('<I', body, 28)
+            if n <= length - 32:
+                src.chunks.append(body[32:32 + n].decode('utf-8', 'replace') or 'none')
         if opcode in (Opcode.FOOTER, Opcode.DATA_END):  # the summary section is no data
             if src.summary is None and not src.damage:
                 warn_partial(f'{src.path}: the summary section after byte {start} is cut off '

@@ -1,11 +1,9 @@
 """What a recording holds, without decoding it: topics, counts, times, rates, chunks."""
 from __future__ import annotations
 
-import struct
 from typing import Optional
 
 from mcap.data_stream import ReadDataStream
-from mcap.opcode import Opcode
 from mcap.records import Channel, Message, MessageIndex, Schema
 
 from drill_twin.errors import RecordingError
@@ -72,8 +70,7 @@ def summary(path: PathLike) -> dict:
                     channels[record.id] = record
                 elif isinstance(record, Message) and record.channel_id in channels:
                     _count(stats, record.channel_id, (record.log_time,))
-            src.file.seek(src.data_start)
-            chunk_count, compression = _count_chunks(src)
+            chunk_count, compression = len(src.chunks), set(src.chunks)
         topics = {}
         for channel_id, channel in channels.items():
             count, first, last = stats.get(channel_id, [0, None, None])
@@ -98,24 +95,3 @@ def summary(path: PathLike) -> dict:
                 'compression': sorted(compression), 'topics': topics}
     finally:
         src.close()
-
-
-def _count_chunks(src: Source) -> tuple[int, set[str]]:
-    """Count the complete chunk records of an unindexed file and their compressions."""
-    count, kinds, pos = 0, set(), src.data_start
-    while pos + 9 <= src.size:
-        src.file.seek(pos)
-        head = src.file.read(9)
-        if len(head) < 9:  # the file shrank while it was read
-            break
-        opcode, length = struct.unpack('<BQ', head)
-        if length > src.size - pos - 9 or opcode in (Opcode.FOOTER, Opcode.DATA_END):
-            break
-        if opcode == Opcode.CHUNK and length >= 8 + 8 + 8 + 4 + 4:
-            src.file.seek(pos + 9 + 8 + 8 + 8 + 4)
-            (n,) = struct.unpack('<I', src.file.read(4))
-            if n <= length - (8 + 8 + 8 + 4 + 4):
-                kinds.add(src.file.read(n).decode('utf-8', 'replace') or 'none')
-                count += 1
-        pos += 9 + length
-    return count, kinds
