@@ -26,22 +26,9 @@ XY_COLOURS = ('tab:blue', 'tab:orange')
 DPI = 110
 
 
-def envelope(t: np.ndarray, y: np.ndarray, max_points: int = MAX_LINE_POINTS
-             ) -> tuple[np.ndarray, np.ndarray]:
-    """Reduce a long line to the min and max of each bucket, in time order.
-
-    Parameters
-    ----------
-    t, y : ndarray, shape (n,)
-        Abscissa and samples.
-    max_points : int
-        Largest number of points returned.
-
-    Returns
-    -------
-    t, y : ndarray
-        At most ``max_points`` points whose polyline has the same envelope as the input.
-    """
+def _envelope(t: np.ndarray, y: np.ndarray, max_points: int = MAX_LINE_POINTS
+              ) -> tuple[np.ndarray, np.ndarray]:
+    """At most ``max_points`` of (t, y): the min and max of each bucket, in time order."""
     n = y.size
     if n <= max_points:
         return t, y
@@ -67,7 +54,7 @@ def save_png(fig: Figure, path: Path) -> None:
 
 
 def _line(ax: Any, s: Series, scale: float = 1.0, **kw: Any) -> None:
-    t, y = envelope(s.t_s, s.y * scale)
+    t, y = _envelope(s.t_s, s.y * scale)
     ax.plot(t, y, lw=0.7, **kw)
 
 
@@ -196,7 +183,7 @@ def forces_figure(runs: Sequence[RunAnalysis], path: Path) -> bool:
                 label += f': mean {f.mean_n:.3g} N, RMS {f.rms_n:.3g} N'
             if yscale == 'log':
                 floor = float(np.min(s.ys[s.ys > 0])) / 2 if np.any(s.ys > 0) else 1e-6
-                t, y = envelope(s.t_s[s.span], np.maximum(s.ys, floor))
+                t, y = _envelope(s.t_s[s.span], np.maximum(s.ys, floor))
                 ax.plot(t, y, lw=0.7, color=RUN_COLOURS[j % 2], label=r.label)
             else:
                 _line(ax, s, 1.0, color=RUN_COLOURS[j % 2], label=label)

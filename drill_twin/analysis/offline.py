@@ -228,11 +228,9 @@ def _forces(series: dict[str, Series]) -> dict[str, ForceSummary]:
     for name in ('mud', 'contact'):
         s = series.get(f'{name}_force')
         if s is not None and s.ys.size:
-            m = s.ys
-            forces[name] = ForceSummary(float(m.mean()), float(np.sqrt(np.mean(m * m))),
-                                        float(m.std()), float(m.max()),
-                                        float(m.std() / m.mean()) if m.mean() > 0 else None,
-                                        s.source)
+            st = signal_stats(s.ys)          # a magnitude: peak is the maximum
+            forces[name] = ForceSummary(st.mean, st.rms, st.std, st.peak,
+                                        st.std / st.mean if st.mean > 0 else None, s.source)
     return forces
 
 

@@ -6,7 +6,6 @@ Time runs along axis 0, extra axes are channels; bad input raises
 from __future__ import annotations
 
 import math
-import operator
 from typing import Any
 
 import numpy as np
@@ -76,8 +75,6 @@ class StreamingLowpass:
                  n_channels: int | None = None) -> None:
         self.sos = design_lowpass(fs, cutoff, order)
         self.fs = float(fs)
-        self.cutoff = float(cutoff)
-        self.order = operator.index(order)
         self._zi_unit = signal.sosfilt_zi(self.sos)            # (n_sections, 2)
         self._coef = [tuple(row) for row in self.sos.tolist()]
         if n_channels is not None:

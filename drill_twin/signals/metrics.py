@@ -76,10 +76,8 @@ def spectrum_metrics(f: ArrayLike, p: ArrayLike, f_sync: Optional[float], *,
         One-sided PSD; channels (e.g. x and y) are summed first.
     f_sync : float or None
         Synchronous frequency, Hz (:func:`sync_frequency`).
-    n_peaks : int
-        Peaks reported.
-    n_harmonics : int
-        Harmonic shares reported (0: none).
+    n_peaks, n_harmonics : int
+        Peaks and harmonic shares reported (0: none).
 
     Raises
     ------

@@ -167,8 +167,6 @@ def _fmt(v: Any) -> str:
         return 'true' if v else 'false'
     if isinstance(v, (float, np.floating)):
         return repr(float(v))
-    if isinstance(v, np.integer):
-        return str(int(v))
     return str(v)
 
 
