@@ -40,6 +40,8 @@ class Source:
         self.damage: Optional[str] = None
         #: compression of each complete chunk record :func:`scan` passed ('none' if unset)
         self.chunks: list[str] = []
+        self.schemas: dict[int, Schema] = {}     # (scan) id -> the schema or channel record
+        self.channels: dict[int, Channel] = {}
         try:
             self.size = os.fstat(self.file.fileno()).st_size
             self._check_header()
@@ -115,8 +117,11 @@ class Source:
         self.file.close()
 
 
-def scan(src: Source) -> Iterator[Any]:
-    """Yield Schema, Channel, Message and Metadata records in file order, without an index.
+_RECORDS = {Opcode.SCHEMA: Schema, Opcode.CHANNEL: Channel, Opcode.METADATA: Metadata}
+
+
+def scan(src: Source) -> Iterator[Message]:
+    """Yield Message records in file order, without an index (schemas and channels: ``src``).
 
     Stops at the footer or at the first record that runs past the end of the file; skips
     (with a warning) records that are framed correctly but fail to parse or fail their CRC.
@@ -155,18 +160,23 @@ def scan(src: Source) -> Iterator[Any]:
         try:
             stream = ReadDataStream(io.BytesIO(body))
             if opcode == Opcode.CHUNK:
-                yield from breakup_chunk(Chunk.read(stream), validate_crc=True)
+                found = breakup_chunk(Chunk.read(stream), validate_crc=True)
             elif opcode == Opcode.MESSAGE:
-                yield Message.read(stream, length)
-            elif opcode == Opcode.SCHEMA:
-                yield Schema.read(stream)
-            elif opcode == Opcode.CHANNEL:
-                yield Channel.read(stream)
-            elif opcode == Opcode.METADATA:
-                yield Metadata.read(stream)
+                found = [Message.read(stream, length)]
+            else:  # Metadata is checked, not used
+                kind = _RECORDS.get(opcode)
+                found = [kind.read(stream)] if kind else []
         except Exception as exc:
             warn_partial(f'{src.path}: skipped a damaged record (opcode {opcode}) at byte '
                          f'{start}: {type(exc).__name__}: {exc}')
+            continue
+        for record in found:
+            if isinstance(record, Schema):
+                src.schemas[record.id] = record
+            elif isinstance(record, Channel):
+                src.channels[record.id] = record
+            elif isinstance(record, Message):
+                yield record
 
 
 def records(src: Source, topics: Optional[Iterable[str]], start_ns: Optional[int],
@@ -188,26 +198,19 @@ def records(src: Source, topics: Optional[Iterable[str]], start_ns: Optional[int
                 f'{src.path}: damaged data in an indexed recording ({type(exc).__name__}: '
                 f'{exc}); recover() copies out what is readable') from exc
         return
-    schemas: dict[int, Schema] = {}
-    channels: dict[int, Channel] = {}
     orphans: set[int] = set()
     for record in scan(src):
-        if isinstance(record, Schema):
-            schemas[record.id] = record
-        elif isinstance(record, Channel):
-            channels[record.id] = record
-        elif isinstance(record, Message):
-            channel = channels.get(record.channel_id)
-            if channel is None:
-                if record.channel_id not in orphans:
-                    orphans.add(record.channel_id)
-                    warn_partial(f'{src.path}: messages of channel {record.channel_id} skipped '
-                                 '(its channel record was lost)')
-                continue
-            if ((wanted is None or channel.topic in wanted)
-                    and (start_ns is None or record.log_time >= start_ns)
-                    and (end_ns is None or record.log_time < end_ns)):
-                yield schemas.get(channel.schema_id), channel, record
+        channel = src.channels.get(record.channel_id)
+        if channel is None:
+            if record.channel_id not in orphans:
+                orphans.add(record.channel_id)
+                warn_partial(f'{src.path}: messages of channel {record.channel_id} skipped '
+                             '(its channel record was lost)')
+            continue
+        if ((wanted is None or channel.topic in wanted)
+                and (start_ns is None or record.log_time >= start_ns)
+                and (end_ns is None or record.log_time < end_ns)):
+            yield src.schemas.get(channel.schema_id), channel, record
 
 
 def iter_messages(path: PathLike, topics: Optional[Iterable[str]] = None,

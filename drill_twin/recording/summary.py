@@ -4,7 +4,7 @@ from __future__ import annotations
 from typing import Optional
 
 from mcap.data_stream import ReadDataStream
-from mcap.records import Channel, Message, MessageIndex, Schema
+from mcap.records import Channel, MessageIndex, Schema
 
 from drill_twin.errors import RecordingError
 from drill_twin.recording.format import PathLike
@@ -64,12 +64,9 @@ def summary(path: PathLike) -> dict:
                 stats.setdefault(channel_id, [count, None, None])[0] = count
         else:
             for record in scan(src):
-                if isinstance(record, Schema):
-                    schemas[record.id] = record
-                elif isinstance(record, Channel):
-                    channels[record.id] = record
-                elif isinstance(record, Message) and record.channel_id in channels:
+                if record.channel_id in src.channels:
                     _count(stats, record.channel_id, (record.log_time,))
+            channels, schemas = src.channels, src.schemas
             chunk_count, compression = len(src.chunks), set(src.chunks)
         topics = {}
         for channel_id, channel in channels.items():
