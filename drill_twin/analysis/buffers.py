@@ -44,10 +44,8 @@ class SampleBuffer:
 
     Parameters
     ----------
-    n_channels : int
-        Values per sample.
-    span_s : float
-        Samples older than ``span_s`` before the newest one may be discarded, in s.
+    n_channels, span_s : int, float
+        Values per sample; history kept before the newest sample, s.
     nominal_rate : float, optional
         Sample rate in Hz; None or 0 estimates it (median interval) from the data.
     """
@@ -147,10 +145,8 @@ class FilteredStream:
     ----------
     settings : StreamSettings
         E.g. :class:`drill_twin.analysis.live.AnalysisSettings`.
-    n_channels : int
-        Values per sample (2: x, y).
-    label : str
-        Name used in error messages (e.g. the topic).
+    n_channels, label : int, str
+        Values per sample (2: x, y); name in error messages (e.g. the topic).
     """
 
     def __init__(self, settings: StreamSettings, n_channels: int = 2,

@@ -36,13 +36,8 @@ ORBIT_KEYS = ('mean_radius_m', 'radial_spread_m', 'orbit_radius_m', 'max_radius_
 
 @dataclass(frozen=True)
 class AnalysisSettings:
-    """Analysis parameters (the analysis node's ROS parameters), validated on construction.
-
-    Raises
-    ------
-    ConfigError
-        A value out of range; the message names the key, the value and the range.
-    """
+    """Analysis parameters (the analysis node's ROS parameters), validated on construction:
+    a value out of range raises ConfigError naming the key, the value and the range."""
 
     cutoff: float = param_field(20.0, 'Hz', 0.0, 10000.0, lo_open=True,
                                 desc='low-pass cut-off; must be below half the sample '
@@ -152,10 +147,8 @@ class LiveAnalyzer:
         self._seen = {n: dict(b.counts) for n, b in self._buffers().items()}
 
     def _buffers(self) -> dict[str, SampleBuffer]:
-        out = {n: s.raw for n, s in self.accel.items()}
-        out.update(self.position)
-        out['drive'] = self.drive
-        return out
+        return {**{n: s.raw for n, s in self.accel.items()}, **self.position,
+                'drive': self.drive}
 
     def add_accel(self, name: str, t_ns: int, x: float, y: float) -> list:
         """Add an acceleration sample (m/s^2); return the filtered samples released."""
@@ -179,10 +172,8 @@ class LiveAnalyzer:
 
     def stream_rate(self) -> Optional[float]:
         """Sample rate of the first accel stream whose rate is known, Hz."""
-        for stream in self.accel.values():
-            if stream.fs or stream.raw.rate_hz:
-                return stream.fs or stream.raw.rate_hz
-        return None
+        return next((s.fs or s.raw.rate_hz for s in self.accel.values()
+                     if s.fs or s.raw.rate_hz), None)
 
     def analyse(self) -> AnalysisResult:
         """Spectra, metrics, residuals and status over the last ``window`` s."""

@@ -87,12 +87,9 @@ def choose_skip(rec: Recording, settings: AnalysisSettings,
 
     Returns
     -------
-    skip_s : float
-        Seconds discarded from the window start.
-    rule : str
-        How it was chosen (for the report).
-    settle_s : float
-        When the drive settled, s from the recording start (NaN without /drive/state).
+    skip_s, rule, settle_s : float, str, float
+        Seconds discarded from the window start; how (for the report); when the drive
+        settled, s from the recording start (NaN without /drive/state).
     """
     w0, w1 = rec.window_start_s, rec.window_end_s
     dur = w1 - w0

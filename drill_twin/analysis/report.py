@@ -99,10 +99,8 @@ def json_safe(value: Any) -> Any:
     if isinstance(value, (np.floating, float)):
         v = float(value)
         return v if math.isfinite(v) else None
-    if isinstance(value, np.integer):
-        return int(value)
-    if isinstance(value, np.bool_):
-        return bool(value)
+    if isinstance(value, (np.integer, np.bool_)):
+        return value.item()
     if isinstance(value, np.ndarray):
         return json_safe(value.tolist())
     return value
@@ -152,8 +150,7 @@ def _ordinal(n: int) -> str:
 def _markdown(doc: dict[str, Any]) -> str:
     runs = doc['runs']
     lines = ['# drill_twin analysis: ' + ' vs '.join(r['label'] for r in runs), '']
-    first = runs[0]
-    st = first['settings']
+    st = runs[0]['settings']
     filt = st['filter']
     lines += ['## Processing', '',
               f'- Low-pass: {_ordinal(filt["order"])}-order Butterworth, '
@@ -189,9 +186,8 @@ def _markdown(doc: dict[str, Any]) -> str:
             lines.append(f'| {topic} | {t["type"]} | {t["count"]} | {_fmt(t["rate_hz"])} | '
                          f'{t["time_source"]} | {flag} |')
         if r['recording']['missing_topics']:
-            lines.append('')
-            lines.append('Not in the window: ' + ', '.join(
-                f'`{t}`' for t in r['recording']['missing_topics']) + '.')
+            lines += ['', 'Not in the window: ' + ', '.join(
+                f'`{t}`' for t in r['recording']['missing_topics']) + '.']
         lines.append('')
     lines += ['## Key numbers', '']
     rows = doc.get('comparison') or comparison_table(runs)

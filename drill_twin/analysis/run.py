@@ -22,13 +22,8 @@ from drill_twin.signals.validate import MAX_ORDER
 @dataclass(frozen=True)
 class AnalysisSettings:
     """Everything the offline analysis can be told: unit, range and meaning of each field
-    in its metadata (:func:`~drill_twin.config.param_field`); validated on construction.
-
-    Raises
-    ------
-    AnalysisError
-        A value out of range; the message names the key, the value and the range.
-    """
+    in its metadata (:func:`~drill_twin.config.param_field`). Validated on construction: a
+    value out of range raises AnalysisError naming the key, the value and the range."""
 
     cutoff_hz: float = param_field(20.0, 'Hz', 0.0, lo_open=True,
                                    desc='low-pass cut-off (paper: 20), below fs/2')

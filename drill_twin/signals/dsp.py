@@ -49,12 +49,13 @@ def design_lowpass(fs: float, cutoff: float = 20.0, order: int = 3) -> FloatArra
 
 
 class StreamingLowpass:
-    """Causal Butterworth low-pass for a live multi-channel stream.
+    """Causal Butterworth low-pass for a live multi-channel stream (delayed: compare it only
+    with causally filtered signals, docs/design.md, Analysis).
 
-    The filter state is carried between calls: :meth:`step`, :meth:`process` (blocks of
-    any size) or both mixed give the samples of one ``sosfilt`` over the whole record. The
-    first sample sets the state to the steady state of a constant input equal to it
-    (``sosfilt_zi(sos) * x0``): no start-up transient.
+    The state is carried between calls: :meth:`step` (the ``sosfilt`` recursion on Python
+    floats), :meth:`process` (blocks of any size) or both mixed give the samples of one
+    ``sosfilt`` over the whole record. The first sample sets the state to the steady state
+    of a constant input equal to it (``sosfilt_zi(sos) * x0``): no start-up transient.
 
     Parameters
     ----------
@@ -63,12 +64,6 @@ class StreamingLowpass:
         :func:`design_lowpass` (defaults 20 Hz and 3).
     n_channels : int, optional
         Number of channels. If omitted it is taken from the first sample or block.
-
-    Notes
-    -----
-    The filter is causal, hence delayed (docs/design.md, Analysis): compare it only with
-    other causally filtered signals, or use :func:`zero_phase_lowpass` offline.
-    :meth:`step` runs the recursion of ``sosfilt`` in the same order on Python floats.
     """
 
     def __init__(self, fs: float, cutoff: float = 20.0, order: int = 3, *,

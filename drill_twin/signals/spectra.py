@@ -45,14 +45,11 @@ def psd(x: ArrayLike, fs: float, *, nperseg: int | None = None,
         Signal, time on axis 0, at least 16 samples.
     fs : float
         Sampling rate in Hz.
-    nperseg : int, optional
-        Segment length in samples, ``2 <= nperseg <= n``.
-    noverlap : int, optional
-        Overlap in samples, ``0 <= noverlap < nperseg`` (default ``nperseg // 2``).
-    window : str or tuple, optional
-        Window for :func:`scipy.signal.get_window` (default Hann).
-    detrend : {'constant', 'linear', False}, optional
-        Per-segment detrending (default: remove the mean).
+    nperseg, noverlap : int, optional
+        Segment length (``2..n``) and overlap (``0..nperseg - 1``, default half), samples.
+    window, detrend : optional
+        Window for :func:`scipy.signal.get_window` (default Hann); per-segment
+        detrending, 'constant' (default: the mean), 'linear' or False.
 
     Returns
     -------

@@ -76,10 +76,8 @@ def run_simulation(cfg: Config, duration: float, sink: Sink, *,
         Model time to simulate, in s.
     profile : SpeedProfile, optional
         Commanded drive speed; default constant ``cfg.drive.speed``.
-    start_ns : int
-        Time stamp of t = 0, in ns since the epoch (fixed by default: same seed, same file).
-    drive_rate : float
-        /drive/state rate, in Hz (the DAQ rate must be a multiple of it).
+    start_ns, drive_rate : int, float
+        Stamp of t = 0, ns since the epoch; /drive/state rate, Hz (divides the DAQ rate).
     start_at_speed : bool
         Start with drive and rotor already spinning at the first command (no run-up).
     progress : callable, optional
