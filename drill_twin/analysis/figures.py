@@ -85,14 +85,12 @@ def orbit_figure(runs: Sequence[RunAnalysis], path: Path) -> bool:
     phi = np.linspace(0, 2 * np.pi, 361)
     for ax, r in zip(axes, runs):
         ax.set_aspect('equal')
-        ax.set_xlim(-lim, lim)
-        ax.set_ylim(-lim, lim)
+        ax.set(xlim=(-lim, lim), ylim=(-lim, lim))
         c = 1e3 * r.settings.clearance
         ax.plot(c * np.cos(phi), c * np.sin(phi), 'k--', lw=1.0,
                 label=f'clearance {c:.1f} mm (stator)')
         ax.plot(0, 0, 'k+', ms=8)
-        ax.set_xlabel('x (mm)')
-        ax.set_ylabel('y (mm)')
+        ax.set(xlabel='x (mm)', ylabel='y (mm)')
         ax.grid(True, lw=0.3)
         if 'disp_x' not in r.series:
             ax.set_title(f'{r.label}\nno displacement')
@@ -263,8 +261,7 @@ def psd_figure(runs: Sequence[RunAnalysis], path: Path) -> bool:
         axes[0, j].set_title(f'{r.label}: {sync}; dotted red: {r.settings.cutoff_hz:g} Hz '
                              'cut-off', fontsize=9)
         axes[-1, j].set_xlabel('frequency (Hz)')
-    # a shared y axis per row would let a quiet run's floor hide a loud run's: so the
-    # limits are those of the loudest run per row
+    # the limits of the loudest run per row, so a quiet run's floor cannot hide a loud run
     for i in range(len(rows)):
         tops = [ax.get_ylim()[1] for ax in axes[i]]
         for ax in axes[i]:
@@ -295,9 +292,8 @@ def spectrogram_figure(runs: Sequence[RunAnalysis], path: Path) -> bool:
                 ax.plot(td, k * np.abs(wd) / (2 * np.pi), color=colour, lw=1.0,
                         ls='-' if k == 1 else '--', label=f'{k}x drive speed')
             ax.legend(loc='upper left', fontsize=7)
-        ax.set_ylim(0, 1.25 * r.settings.cutoff_hz)
-        ax.set_xlabel('time from recording start (s)')
-        ax.set_ylabel('frequency (Hz)')
+        ax.set(ylim=(0, 1.25 * r.settings.cutoff_hz), xlabel='time from recording start (s)',
+               ylabel='frequency (Hz)')
         ax.set_title(f'{r.label}: {sg.label}', fontsize=9)
     save_png(fig, path)
     return True

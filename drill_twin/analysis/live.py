@@ -285,9 +285,8 @@ class LiveAnalyzer:
                 out.problems.append(f'{kind} residual {self.labels[a]} - {self.labels[b]} is '
                                     f'{rel:.3g} of the signal RMS (> residual_warn = '
                                     f'{self.settings.residual_warn:g})')
-        # In the rolling-contact regime (100 rpm) rig and twin whirl at the same radius and
-        # rate but their phases drift apart, so the sample-wise residuals above approach
-        # sqrt(2) even when the model is right: these compare what the phase does not touch.
+        # Rolling contact (100 rpm): same radius and rate but drifting phases take the
+        # sample-wise residuals towards sqrt(2); these compare what the phase does not touch.
         for key, name in (('mean_radius_m', 'orbit_radius_residual_m'),
                           ('whirl_frequency_hz', 'whirl_frequency_residual_hz')):
             a, b = (out.metrics.get(f'{n}_orbit_{key}') for n in POSITION_STREAMS)

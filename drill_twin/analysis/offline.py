@@ -213,8 +213,7 @@ def _processing(settings: AnalysisSettings, series: dict[str, Series]) -> dict[s
 
 
 def _default_label(rec: Recording, drive: DriveSummary) -> str:
-    name = os.path.basename(rec.path)
-    rpm = drive.mean_rpm
+    name, rpm = os.path.basename(rec.path), drive.mean_rpm
     if rpm is None:
         return name
     return f'{name} ({rpm:.0f} rpm{", varying" if drive.speed_varies else ""})'
@@ -320,8 +319,6 @@ def process(recording: Recording, settings: Optional[AnalysisSettings] = None, *
 
 def analyze(recording: Recording, settings: Optional[AnalysisSettings] = None
             ) -> dict[str, Any]:
-    """The analysis of one recording as the JSON-able run entry of ``summary.json``.
-
-    Every key and unit is documented in docs/summary-schema.md.
-    """
+    """The analysis of one recording as the JSON-able run entry of ``summary.json`` (every
+    key and unit in docs/summary-schema.md)."""
     return process(recording, settings).summary

@@ -15,8 +15,7 @@ from drill_twin.analysis.figures import make_figures
 from drill_twin.analysis.run import RunAnalysis
 from drill_twin.errors import AnalysisError
 
-#: Version of the ``summary.json`` schema: bump when a key is removed or changes meaning
-#: (adding a key is compatible).
+#: Version of the ``summary.json`` schema, bumped when a key is removed or changes meaning.
 SCHEMA_VERSION = 1
 SCHEMA = f'drill_twin.analysis/{SCHEMA_VERSION}'
 
@@ -108,10 +107,8 @@ def json_safe(value: Any) -> Any:
 
 def build_summary(runs: Sequence[RunAnalysis], figures: Optional[dict[str, str]] = None
                   ) -> dict[str, Any]:
-    """The ``summary.json`` document: schema, runs, comparison (two runs), figures.
-
-    NaN and infinities become ``null`` (JSON has no NaN).
-    """
+    """The ``summary.json`` document: schema, runs, comparison (two runs), figures; NaN
+    and infinities as ``null`` (JSON has no NaN)."""
     doc: dict[str, Any] = {'schema': SCHEMA, 'generator': 'drill-twin analyze',
                            'runs': [r.summary for r in runs]}
     if len(runs) > 1:

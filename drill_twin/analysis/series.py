@@ -13,15 +13,10 @@ from drill_twin.signals import dsp
 __all__ = ['build_series']
 
 
-def _has_values(stream: Stream, name: str) -> bool:
-    """True if column ``name`` holds at least one finite sample."""
-    return bool(np.isfinite(np.asarray(stream[name], dtype=float)).any())
-
-
 def _grid(stream: Stream, names: Sequence[str], t0_ns: int
-          ) -> tuple[np.ndarray, dict[str, np.ndarray], float]:
+          ) -> tuple[np.ndarray, np.ndarray, float]:
+    """Uniform grid (s from ``t0_ns``), the columns on it (gaps interpolated), fs in Hz."""
     t_ns, cols = stream.uniform(names)
-    fs = stream.fs
     for name, col in cols.items():
         bad = ~np.isfinite(col)
         if bad.all():
@@ -29,7 +24,8 @@ def _grid(stream: Stream, names: Sequence[str], t0_ns: int
         if bad.any():
             ok = ~bad
             cols[name] = np.interp(np.arange(col.size), np.flatnonzero(ok), col[ok])
-    return (t_ns - t0_ns).astype(np.float64) * 1e-9, cols, fs
+    return ((t_ns - t0_ns).astype(np.float64) * 1e-9,
+            np.column_stack([cols[c] for c in names]), stream.fs)
 
 
 def _lowpass(block: np.ndarray, fs: float, settings: AnalysisSettings, what: str,
@@ -92,13 +88,12 @@ def build_series(rec: Recording, settings: AnalysisSettings, span: tuple[float, 
         stream = rec.get(topic)
         if stream is None or len(stream) < 16 or not all(c in stream for c in cols):
             return None
-        if not all(_has_values(stream, c) for c in cols):
+        if not all(np.isfinite(np.asarray(stream[c], dtype=float)).any() for c in cols):
             # e.g. a measured /rig/truth (imported probe data) carries no contact force
             if not quiet:
                 notes.append(f'{topic}: no {", ".join(cols)} values; not analysed')
             return None
-        t_s, data, fs = _grid(stream, cols, t0)
-        raw = np.column_stack([data[c] for c in cols])
+        t_s, raw, fs = _grid(stream, cols, t0)
         if topic == '/rig/accel' and stream.frame_id == 'chuck':
             raw = np.column_stack(_chuck_to_stator(rec, t_s, raw[:, 0], raw[:, 1], notes))
         filt, ok = _lowpass(raw, fs, settings, topic, notes)

@@ -22,10 +22,8 @@ MIN_SPEED_RAD_S = 1e-6
 
 
 def sync_frequency(speed_rad_s: float) -> Optional[float]:
-    """Synchronous (1x) frequency ``|speed| / 2 pi`` in Hz of a drive speed in rad/s.
-
-    None when the speed is not finite or below ``MIN_SPEED_RAD_S`` (standstill).
-    """
+    """Synchronous (1x) frequency ``|speed| / 2 pi`` in Hz of a drive speed in rad/s; None
+    when the speed is not finite or below ``MIN_SPEED_RAD_S`` (standstill)."""
     speed = float(speed_rad_s)
     if not math.isfinite(speed) or abs(speed) <= MIN_SPEED_RAD_S:
         return None
@@ -51,11 +49,8 @@ def signal_stats(y: ArrayLike) -> SignalStats:
 
 @dataclass(frozen=True)
 class SpectrumMetrics:
-    """What a one-sided PSD says about the response (frequencies in Hz).
-
-    ``synchronous_ratio`` is :func:`~drill_twin.signals.spectra.synchronous_ratio`, NaN
-    without a synchronous frequency in ``(floor, f_max]``.
-    """
+    """What a one-sided PSD says about the response (frequencies in Hz); the synchronous
+    ratio is NaN without a synchronous frequency in ``(floor, f_max]``."""
 
     dominant_frequency_hz: float             # strongest peak above the floor; NaN: none
     peaks: tuple[tuple[float, float], ...]   # (frequency, PSD), strongest first

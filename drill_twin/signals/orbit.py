@@ -16,8 +16,7 @@ from numpy.typing import ArrayLike
 from drill_twin.errors import AnalysisError
 from drill_twin.signals.validate import check_fs, check_signal
 
-#: Orbits that never leave the orbit centre by more than this (m) are stationary:
-#: ``whirl_direction == 'none'``.
+#: Orbits that never leave their centre by more than this (m) are stationary ('none').
 STATIONARY_TOL_M = 1e-9
 #: Whirl needs ``|sum(dtheta)| / sum(|dtheta|)`` at least this large; noise about a
 #: fixed point gives a random walk of the angle with a value near 0, a clean orbit 1.
@@ -114,7 +113,7 @@ def orbit_metrics(x: ArrayLike, y: ArrayLike, *, fs: float | None = None,
     # The mean over a part turn is biased, so once the whirl is established centre and
     # shape are re-estimated over whole turns (twice: the span depends on the centre).
     cx, cy = float(xa.mean()), float(ya.mean())
-    theta = _polar_angle(xa, ya, cx, cy)
+    theta = np.unwrap(np.arctan2(ya - cy, xa - cx))
     consistency = _consistency(theta)
     span = slice(None)
     n_turns, k_turns = _whole_turns(theta)
@@ -122,7 +121,7 @@ def orbit_metrics(x: ArrayLike, y: ArrayLike, *, fs: float | None = None,
         for _ in range(2):
             span = slice(0, max(int(round(k_turns)), 3))
             cx, cy = float(xa[span].mean()), float(ya[span].mean())
-            theta = _polar_angle(xa, ya, cx, cy)
+            theta = np.unwrap(np.arctan2(ya - cy, xa - cx))
             n_turns, k_turns = _whole_turns(theta)
             if n_turns < 1:
                 break
@@ -157,11 +156,6 @@ def orbit_metrics(x: ArrayLike, y: ArrayLike, *, fs: float | None = None,
                         float(np.percentile(r, 95)), float(r.max()),
                         float(np.hypot(dx, dy).mean()), semi_major, semi_minor, angle, aspect,
                         direction, freq, consistency, n, duration)
-
-
-def _polar_angle(x: np.ndarray, y: np.ndarray, cx: float, cy: float) -> np.ndarray:
-    """Unwrapped polar angle of (x, y) about (cx, cy), rad."""
-    return np.unwrap(np.arctan2(y - cy, x - cx))
 
 
 def _consistency(theta: np.ndarray) -> float:

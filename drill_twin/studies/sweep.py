@@ -191,7 +191,6 @@ class TableWriter:
     """Appends rows to the sweep CSV as cases finish, so an interrupted sweep resumes."""
 
     def __init__(self, path: Path, grid_keys: Sequence[str]):
-        self.path = path
         self.columns = list(grid_keys) + [c for c in COLUMNS if c not in grid_keys]
         existing = read_table(path)
         if existing and list(existing[0].keys()) != self.columns:
