@@ -70,14 +70,9 @@ class AnalysisNode(Node):
         last ``window`` s, accelerations in (m/s^2)^2/Hz, positions in m^2/Hz (rows
         ``PSD_ROWS``; layout: docs/design.md, "/analysis/psd and /analysis/metrics").
     analysis/metrics : diagnostic_msgs/DiagnosticArray, every ``period``
-        One status ``drill_twin/analysis/metrics`` whose KeyValues are the metrics of
-        :meth:`drill_twin.analysis.live.LiveAnalyzer.analyse` (unit in the key:
-        ``*_dominant_frequency_hz``, ``*_synchronous_ratio``, ``drive_frequency_hz``,
-        ``truth_orbit_*``/``twin_state_orbit_*``, ``accel_residual_rms_m_s2``,
-        ``accel_residual_relative``, ``position_residual_rms_m``,
-        ``position_residual_relative``, the phase-insensitive ``orbit_radius_residual_m``
-        and ``whirl_frequency_residual_hz``, per-stream counters ``*_accepted``,
-        ``*_nan``, ``*_duplicate``, ``*_out_of_order``, ``*_gaps``, ``*_missing``).
+        One status ``drill_twin/analysis/metrics``: the KeyValues of
+        :meth:`drill_twin.analysis.live.LiveAnalyzer.analyse`, unit in the key (list:
+        docs/design.md, "/analysis/psd and /analysis/metrics").
     /diagnostics : diagnostic_msgs/DiagnosticArray, every ``period``
         Status ``drill_twin/analysis``: OK, WARN (no data, stale stream, dropped NaN /
         duplicate / out-of-order samples, gaps, a residual above ``residual_warn``,
@@ -86,15 +81,10 @@ class AnalysisNode(Node):
 
     Parameters
     ----------
-    cutoff : float, Hz (20.0), (0, 10000], and below half the sample rate
-    order : int (3), [1, 10]
-    period : float, s (1.0), [0.05, 60]
-    window : float, s (10.0), [0.5, 600]
-    residual_warn : float (0.5), [0, 100]; relative RMS residual (rig - twin) / rig
-    sample_rate : float, Hz (0 = estimated from the first samples), [0, 100000]
-    psd_max_frequency : float, Hz (50.0), (0, 100000]
-
-    Out-of-range values are refused at start-up (exit status 2) and by set_parameters.
+    cutoff, order, period, window, residual_warn, sample_rate, psd_max_frequency
+        :class:`drill_twin.analysis.live.AnalysisSettings` (units, defaults and ranges in
+        each parameter's descriptor); out-of-range values are refused at start-up (exit
+        status 2) and by set_parameters.
     """
 
     def __init__(self, node_name: str = 'analysis', **kwargs: Any) -> None:

@@ -46,15 +46,9 @@ class RigNode(ModelNode):
 
     Parameters
     ----------
-    every key of ``config/defaults.yaml`` (``rotor.*``, ``mud.*``, ``solver.dt``, ...)
-        validated like the YAML; ``sensors.rate`` (the DAQ rate) is read-only; ``drive.*``
-        is unused (the drive is prescribed). Updates apply from the next tick; a
-        ``solver.dt`` beyond the real-time budget and run-time ``use_sim_time`` changes
-        are refused.
-    tick_rate : float, Hz (default 50; read-only)
-        Blocks of ``sensors.rate / tick_rate`` samples (20 at 1 kHz).
-    drive_timeout : float, s (default 0.5)
-    max_backlog : float, s (default 1.0)
+    every key of ``config/defaults.yaml`` (``sensors.rate`` read-only; ``drive.*`` unused),
+    ``tick_rate`` (Hz, read-only), ``drive_timeout`` and ``max_backlog`` (s): see
+    :mod:`drill_twin.nodes.model_node`; each descriptor gives unit, default and range.
     """
 
     prefix = 'rig'

@@ -92,13 +92,10 @@ class ServoDriveNode(Node):
 
     Parameters
     ----------
-    drive.max_speed : float, rad/s (0, 100]
-    drive.max_acceleration : float, rad/s^2 (0, 1000]
-    drive.time_constant : float, s (0, 10]
-    watchdog_timeout : float, s [0, 60] (default 3; 0: off)
-    stop_timeout : float, s (0, 600] (default 5): longest controlled stop at shutdown
-    publish_rate : float, Hz [1, 1000] (default 100; read-only)
-    enabled_on_start : bool (default false; read-only)
+    ``drive.max_speed``, ``drive.max_acceleration``, ``drive.time_constant`` (config keys),
+    ``watchdog_timeout`` (s, 0: off), ``stop_timeout`` (s, longest controlled stop at
+    shutdown), ``publish_rate`` (Hz, read-only), ``enabled_on_start`` (read-only): units,
+    defaults and ranges in each parameter's descriptor.
     """
 
     def __init__(self, **kwargs: Any):

@@ -78,11 +78,8 @@ class TwinNode(ModelNode):
 
     Parameters
     ----------
-    every config key, as for the rig (``sensors.rate`` read-only)
-    publish_rate : float, Hz (default 0 = ``sensors.rate``, the DAQ rate)
-        Output rate; every ``sensors.rate / publish_rate``-th sample is published. It must
-        be ``sensors.rate``/N (N whole) or 0; other rates are refused, not rounded.
-    tick_rate, drive_timeout, max_backlog : as for the rig
+    as for the rig, and ``publish_rate`` (Hz, 0 = the DAQ rate ``sensors.rate``): every
+    N-th sample is published; a rate that is not ``sensors.rate``/N is refused, not rounded.
     """
 
     prefix = 'twin'
