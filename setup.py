@@ -15,6 +15,7 @@ NODES = {
     'analysis': 'drill_twin.nodes.analysis:main',
     'recorder': 'drill_twin.nodes.recorder:main',
     'replay': 'drill_twin.nodes.replay:main',
+    'foxglove_bridge': 'drill_twin.nodes.foxglove_bridge:main',
 }
 
 setup(
@@ -26,6 +27,8 @@ setup(
         ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
         ('share/' + package_name, ['package.xml']),
         (os.path.join('share', package_name, 'config'), glob('config/*.yaml')),
+        (os.path.join('share', package_name, 'config', 'foxglove'),
+         glob('config/foxglove/*.json')),
     ],
     python_requires='>=3.10',
     install_requires=[
@@ -38,6 +41,7 @@ setup(
         'tqdm>=4.60',
         'matplotlib>=3.7',
         'dask[distributed]>=2024.1',
+        'foxglove-sdk>=0.30',
     ],
     zip_safe=True,
     maintainer='drill_twin developers',
