@@ -58,6 +58,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument('--executor', choices=('events', 'single', 'multi'), default='events')
     p.add_argument('--domain-id', type=int, metavar='N',
                    help="ROS_DOMAIN_ID for this lab (default: the environment's)")
+    p.add_argument('--foxglove', nargs='?', const='', metavar='[HOST:]PORT',
+                   help='serve the live topics to Foxglove at ws://HOST:PORT (default '
+                   '127.0.0.1:8765; another host exposes the data to that network)')
     p.set_defaults(func=cmd_lab)
 
 
@@ -168,6 +171,18 @@ class _Lab:
                                        *extra])
 
 
+def add_foxglove(lab: '_Lab', args: argparse.Namespace, *extra):
+    """The Foxglove bridge node if ``--foxglove`` was given, else None."""
+    if getattr(args, 'foxglove', None) is None:
+        return None
+    from rclpy.parameter import Parameter
+
+    from drill_twin.nodes.foxglove_bridge import FoxgloveBridgeNode, parse_address
+    host, port = parse_address(args.foxglove)
+    return lab.add(FoxgloveBridgeNode, [Parameter('host', value=host),
+                                        Parameter('port', value=port), *extra])
+
+
 def _run_live(args, profile) -> dict:
     from drill_twin.nodes.analysis import AnalysisNode
     from drill_twin.nodes.operator import OperatorNode, PerformanceMonitor
@@ -178,6 +193,7 @@ def _run_live(args, profile) -> dict:
     with _Lab(args) as lab:
         common = _overrides(args.set)
         recorder = lab.recorder(args)
+        add_foxglove(lab, args)
         drive = lab.add(ServoDriveNode)
         lab.add(RigNode, common + _overrides(args.rig_set))
         sensors = _overrides(args.set, args.rig_set, prefix='sensors.')
@@ -216,6 +232,7 @@ def _run_replay(args) -> dict:
     with _Lab(args) as lab:
         recorder = lab.recorder(args, sim,
                                 Parameter('exclude', Parameter.Type.STRING_ARRAY, ['/clock']))
+        add_foxglove(lab, args, sim)
         lab.add(TwinNode, [sim] + _overrides(args.set) + _overrides(args.twin_set))
         monitor = lab.add(PerformanceMonitor, [sim], prefixes=('twin',))
         lab.add(AnalysisNode, [sim])
