@@ -118,3 +118,107 @@ def test_imported_experiment_goes_through_analyze(tmp_path, src):
     # the example is a 50 rpm run: the orbit is forward and synchronous
     assert '"whirl_direction": "forward"' in text
     assert (tmp_path / 'report' / 'orbit.png').stat().st_size > 5000
+
+
+def _topics(path):
+    msgs = {}
+    for topic, _, log_ns, _, msg in iter_messages(path):
+        msgs.setdefault(topic, []).append((log_ns, msg))
+    return msgs
+
+
+def test_torsional_mat_export_keeps_every_channel(tmp_path, capsys):
+    """MATLAB v5 vectors of a torsional rig: the twist rate is derived from two speeds,
+    the twist integrated from it, the weight on bit carried as an extra topic."""
+    from scipy.io import loadmat
+    out = tmp_path / 'torsion.mcap'
+    assert _import(EX / 'daq_torsion.mat', EX / 'torsion_mapping.yaml', out) == 0
+    printed = capsys.readouterr().out
+    assert "variable 'fs' not imported" in printed
+    raw = loadmat(EX / 'daq_torsion.mat', squeeze_me=True)
+    msgs = _topics(out)
+    assert sorted(msgs) == ['/daq/bit_speed', '/daq/wob', '/drive/state', '/rig/torque',
+                            '/rig/truth']
+    assert all(len(v) == raw['time'].size for v in msgs.values())
+    rate = np.array([m.velocity[2] for _, m in msgs['/rig/truth']])
+    np.testing.assert_allclose(rate, (raw['bit_speed'] - raw['top_speed']) * math.pi / 30,
+                               rtol=1e-12, atol=1e-12)
+    twist = np.array([m.position[2] for _, m in msgs['/rig/truth']])
+    t = raw['time']
+    expected = np.concatenate([[0], np.cumsum(0.5 * (rate[1:] + rate[:-1]) * np.diff(t))])
+    np.testing.assert_allclose(twist, expected, atol=1e-9)
+    # x, y are not measured: NaN, not a rotor resting at the centre
+    assert all(math.isnan(m.position[0]) for _, m in msgs['/rig/truth'][:10])
+    wob = np.array([m.data for _, m in msgs['/daq/wob']])
+    np.testing.assert_allclose(wob, raw['wob'])
+    assert [t for t, _ in msgs['/daq/wob']] == [t for t, _ in msgs['/rig/torque']]
+
+
+def test_csv_with_units_row_carries_unmapped_columns(tmp_path, capsys):
+    src = _write(tmp_path, 'd.csv', 'Time,Top speed,Bit speed,WOB,Temp,Note\n'
+                 's,rpm,rpm,kN,degC,-\n0,60,0,1.2,21,1\n0.001,60,30,1.3,21,2\n'
+                 '0.002,60,90,1.1,22,3\n')
+    mapping = _write(tmp_path, 'm.yaml', 'time: {column: Time}\ntopics:\n  /drive/state:\n'
+                     '    velocity: {column: Top speed}\n  /rig/truth:\n'
+                     "    twist_rate: {expr: '(`Bit speed` - `Top speed`) / 1', unit: rpm}\n"
+                     'ignore: [Note]\n')
+    out = tmp_path / 'o.mcap'
+    assert _import(src, mapping, out) == 0
+    printed = capsys.readouterr().out
+    assert "unmapped column 'WOB' carried as /daq/WOB" in printed
+    assert "unmapped column 'Temp' carried as /daq/Temp" in printed
+    assert 'ignored (mapping "ignore"): Note' in printed
+    msgs = _topics(out)
+    assert '/daq/Note' not in msgs and '/daq/Bit_speed' not in msgs
+    # kN from the units row -> N; an unknown unit (degC) is carried as it is
+    assert [m.data for _, m in msgs['/daq/WOB']] == pytest.approx([1200, 1300, 1100])
+    assert [m.data for _, m in msgs['/daq/Temp']] == [21, 21, 22]
+    w = [m.velocity[0] for _, m in msgs['/drive/state']]
+    assert w == pytest.approx([2 * math.pi] * 3)                   # rpm from the units row
+    assert [m.velocity[2] for _, m in msgs['/rig/truth']] == pytest.approx(
+        [-2 * math.pi, -math.pi, math.pi])
+
+
+@pytest.mark.parametrize('expr,fragment', [
+    ("__import__('os').system('true')", 'is not allowed in expr'),
+    ('ax ** 2', "'ax ** 2' is not allowed"),
+    ('ax.real', "'ax.real' is not allowed"),
+    ('ax +', 'is not valid'),
+    ('ax - bx', "column 'bx' not found"),
+    ('2 * 3', 'reads no column'),
+])
+def test_unsafe_or_bad_expressions_are_refused(tmp_path, capsys, expr, fragment):
+    src = _write(tmp_path, 'd.csv', 't,ax\n0,1\n0.1,2\n')
+    mapping = _write(tmp_path, 'm.yaml', 'time: {column: t, unit: s}\ntopics:\n'
+                     f'  /rig/accel:\n    x: {{expr: "{expr}", unit: g}}\n')
+    assert _import(src, mapping, tmp_path / 'o.mcap') == 2
+    err = capsys.readouterr().err
+    assert fragment in err and '/rig/accel.x' in err and 'Traceback' not in err
+
+
+def test_unit_disagreeing_with_the_units_row_is_refused(tmp_path, capsys):
+    src = _write(tmp_path, 'd.csv', 't,ax\ns,g\n0,1\n0.1,2\n')
+    assert _import(src, _write(tmp_path, 'm.yaml', MAP % 'm/s^2'), tmp_path / 'o.mcap') == 2
+    assert "unit 'm/s^2' disagrees with the file's unit 'g'" in capsys.readouterr().err
+
+
+def test_stray_stamps_before_the_clock_do_not_stretch_the_window(tmp_path):
+    """Diagnostics logged at time 0 (a node on sim time before /clock) beside DAQ streams
+    stamped in 2018: the analysis window is that of the contract streams, with a warning."""
+    import warnings
+    from drill_twin.analysis.offline import process
+    from drill_twin.analysis.run import AnalysisSettings
+    from drill_twin.recording.dataset import load_recording
+    from drill_twin.recording.importer import import_file, load_mapping
+    from drill_twin.recording.writer import McapRecorder
+    out = tmp_path / 'mixed.mcap'
+    with McapRecorder(str(out), flush_interval_s=None) as rec:
+        import_file(EX / 'daq_torsion.mat', load_mapping(EX / 'torsion_mapping.yaml'), rec)
+        rec.add_channel('/diagnostics', 'diagnostic_msgs/msg/DiagnosticArray')
+        rec.write('/diagnostics', {'header': {'stamp': {'sec': 0, 'nanosec': 0}}}, 0, 0)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter('always')
+        run = process(load_recording(out), AnalysisSettings())
+    assert run.window.start_s == 0.0 and run.window.end_s == pytest.approx(20.0, abs=0.01)
+    assert run.window.skip_s == pytest.approx(5.0, abs=0.01)
+    assert any('the window is that of the analysed topics' in str(w.message) for w in caught)

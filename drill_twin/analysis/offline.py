@@ -184,7 +184,8 @@ def _orbit(sx: Series, sy: Series, f_sync: Optional[float], settings: AnalysisSe
 
 def _processing(settings: AnalysisSettings, series: dict[str, Series]) -> dict[str, Any]:
     """The ``settings`` entry of a run in ``summary.json``."""
-    fs_main = next((series[k].fs for k in ('disp_x', 'accel_x') if k in series), None)
+    fs_main = next((series[k].fs for k in ('disp_x', 'accel_x', 'torque') if k in series),
+                   next((s.fs for s in series.values()), None))
     nperseg = noverlap = None
     if fs_main is not None:
         nperseg, noverlap = welch_segments(fs_main, None, settings.psd_segment_s,

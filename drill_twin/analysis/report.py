@@ -19,7 +19,8 @@ from drill_twin.errors import AnalysisError
 SCHEMA_VERSION = 1
 SCHEMA = f'drill_twin.analysis/{SCHEMA_VERSION}'
 
-#: Rows of the key-number table: (label, unit, path into the run summary, scale).
+#: Rows of the key-number table: (label, unit, path into the run summary, scale). Without
+#: displacement or acceleration (a torsional experiment) the torque rows come first.
 KEY_ROWS: list[tuple[str, str, tuple[str, ...], float]] = [
     ('mean drive speed', 'rpm', ('drive', 'mean_rpm'), 1.0),
     ('drive speed std', 'rpm', ('drive', 'std_rpm'), 1.0),
@@ -52,6 +53,8 @@ KEY_ROWS: list[tuple[str, str, tuple[str, ...], float]] = [
     ('mud force: std / mean', '-', ('forces', 'mud', 'variation'), 1.0),
     ('contact force: mean', 'N', ('forces', 'contact', 'mean_n'), 1.0),
     ('contact force: max', 'N', ('forces', 'contact', 'max_n'), 1.0),
+    ('shaft torque: dominant frequency (stick-slip)', 'Hz',
+     ('signals', 'torque', 'dominant_frequency_hz'), 1.0),
     ('shaft torque: mean', 'N*m', ('signals', 'torque', 'mean'), 1.0),
     ('shaft torque: RMS', 'N*m', ('signals', 'torque', 'rms'), 1.0),
 ]
@@ -76,7 +79,9 @@ def comparison_table(runs: Sequence[dict]) -> list[dict[str, Any]]:
     and a missing key gives ``None``.
     """
     rows = []
-    for label, unit, path, scale in KEY_ROWS:
+    lateral = any(k in r.get('signals', {}) for r in runs for k in ('disp_x', 'accel_x'))
+    order = KEY_ROWS if lateral else sorted(KEY_ROWS, key=lambda row: row[2][1] != 'torque')
+    for label, unit, path, scale in order:
         values = [_value(r, path, scale) for r in runs]
         if all(v is None for v in values):
             continue
@@ -148,25 +153,31 @@ def _markdown(doc: dict[str, Any]) -> str:
     runs = doc['runs']
     lines = ['# drill_twin analysis: ' + ' vs '.join(r['label'] for r in runs), '']
     st = runs[0]['settings']
-    filt = st['filter']
+    filt, welch = st['filter'], st['psd']
+    segment = (f'{welch["nperseg"]} samples at {_fmt(welch["fs_hz"])} Hz'
+               if welch.get('nperseg') else 'segment x sample rate of each signal')
+    accel = any('accel_x' in r['signals'] for r in runs)
     lines += ['## Processing', '',
               f'- Low-pass: {_ordinal(filt["order"])}-order Butterworth, '
               f'{filt["cutoff_hz"]:g} Hz cut-off, applied **zero-phase** '
               '(`scipy.signal.sosfiltfilt`, forward and backward: no delay, offline only; the '
               'effective magnitude is |H|^2, -6 dB at the cut-off).',
-              f'- PSD: Welch, {st["psd"]["window"]} window, {st["psd"]["segment_s"]:g} s '
-              f'segments ({st["psd"]["nperseg"]} samples at {_fmt(st["psd"]["fs_hz"])} Hz), '
-              f'{100 * st["psd"]["overlap"]:g} % overlap, {st["psd"]["resolution_hz"]:g} Hz '
-              'bins; 1x = mean drive speed / 2 pi, synchronous ratio = power within '
-              'max(3 bins, 10 % of 1x) of 1x over the power above '
-              f'{st["min_frequency_hz"]:g} Hz.',
+              f'- PSD: Welch, {welch["window"]} window, {welch["segment_s"]:g} s '
+              f'segments ({segment}), {100 * welch["overlap"]:g} % overlap, '
+              f'{welch["resolution_hz"]:g} Hz bins; 1x = mean drive speed / 2 pi, '
+              'synchronous ratio = power within max(3 bins, 10 % of 1x) of 1x over the power '
+              f'above {st["min_frequency_hz"]:g} Hz.',
               '- Displacement: ' + '; '.join(
                   f'{r["label"]}: {r["orbit"]["source"] if "orbit" in r else "none"}'
-                  for r in runs) + '. Acceleration is integrated with a '
-              f'{st["integration"]["highpass_hz"]:g} Hz drift high-pass of order '
-              f'{st["integration"]["order"]} (applied once to velocity and displacement).',
-              f'- Clearance (stator circle in the orbit plot): '
-              f'{1e3 * st["clearance_m"]:.1f} mm.', '']
+                  for r in runs) + '.' + (
+                  ' Acceleration is integrated with a '
+                  f'{st["integration"]["highpass_hz"]:g} Hz drift high-pass of order '
+                  f'{st["integration"]["order"]} (applied once to velocity and displacement).'
+                  if accel else '')]
+    if any('orbit' in r or 'orbit_integrated' in r for r in runs):
+        lines.append(f'- Clearance (stator circle in the orbit plot): '
+                     f'{1e3 * st["clearance_m"]:.1f} mm.')
+    lines.append('')
     lines += ['## Recordings', '']
     for r in runs:
         w = r['window']
@@ -185,6 +196,9 @@ def _markdown(doc: dict[str, Any]) -> str:
         if r['recording']['missing_topics']:
             lines += ['', 'Not in the window: ' + ', '.join(
                 f'`{t}`' for t in r['recording']['missing_topics']) + '.']
+        if r['recording'].get('other_topics'):
+            lines += ['', 'Also in the file, not analysed: ' + ', '.join(
+                f'`{t}`' for t in r['recording']['other_topics']) + '.']
         lines.append('')
     lines += ['## Key numbers', '']
     rows = doc.get('comparison') or comparison_table(runs)
@@ -277,6 +291,10 @@ def format_text_summary(doc: dict[str, Any]) -> str:
         if oi and oi.get('mean_radius_error') is not None:
             lines.append(f'  accel   integrated orbit radius {1e3 * oi["mean_radius_m"]:.2f} mm '
                          f'({100 * oi["mean_radius_error"]:+.1f} % vs truth)')
+        tq = r['signals'].get('torque')
+        if tq:
+            lines.append(f'  torque  dominant {_fmt(tq.get("dominant_frequency_hz"))} Hz, '
+                         f'mean {_fmt(tq.get("mean"))} N*m, RMS {_fmt(tq.get("rms"))} N*m')
         if 'mud' in fo:
             lines.append(f'  mud     RMS {_fmt(fo["mud"]["rms_n"])} N, std/mean '
                          f'{_fmt(fo["mud"]["variation"])}')

@@ -126,6 +126,13 @@ CONTRACT: dict[str, Topic] = {t.name: t for t in (
 SAMPLES_TOPIC = Topic('/rig/samples', 'std_msgs/msg/Float64MultiArray',
                       'one block of model outputs per rig tick', None, ())
 
+#: Extra measured DAQ channels (``drill-twin import``): one topic per channel,
+#: ``/daq/<name>`` (std_msgs/Float64, no header: log time = sample time), ``data`` in SI when
+#: a unit is known, else as in the file. Outside TOPICS: analysis lists them, replay plays them.
+DAQ_PREFIX = '/daq/'
+DAQ_TOPIC = Topic(DAQ_PREFIX + '<name>', 'std_msgs/msg/Float64', 'extra DAQ channel', None,
+                  (Column('data', 'value', '-'),))
+
 #: topic -> ROS 2 message type
 TOPICS: dict[str, str] = {name: t.type for name, t in CONTRACT.items()}
 

@@ -19,6 +19,7 @@ from numpy.typing import NDArray
 
 from drill_twin.contract import TOPICS
 from drill_twin.contract.stamps import seconds_to_ns
+from drill_twin.contract.units import NS_PER_S
 from drill_twin.errors import AnalysisError
 from drill_twin.recording.extract import DatasetWarning, read_decoded, read_raw
 from drill_twin.recording.format import PathLike
@@ -325,6 +326,15 @@ def load_recording(path: PathLike, start_s: Optional[float] = None,
             f'(the recording has {", ".join(in_file) or "no topics"})')
 
     raw = {t: c.finish() + (c,) for t, c in collectors.items() if c.logs}
+    first = min((int(r[1].min()) for r in raw.values()), default=t_first)
+    last = max((int(r[1].max()) for r in raw.values()), default=t_last)
+    if start_s is None and end_s is None and max(first - t_first, t_last - last) > NS_PER_S:
+        # e.g. /rosout stamped 0 by a node on sim time before the first /clock
+        _warn_list(log, f'{path}: other topics have log times from {t_first * 1e-9:.3f} s to '
+                   f'{t_last * 1e-9:.3f} s; the window is that of the analysed topics, '
+                   f'{first * 1e-9:.3f} s to {last * 1e-9:.3f} s')
+        t_first, t_last = first, last
+        duration_s = w1 = (last - first) * 1e-9
     offsets = {}
     for topic, (stamps, logs, _, col) in raw.items():
         if col.stamped and stamps.size and np.all(stamps > 0):

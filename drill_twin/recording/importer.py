@@ -1,24 +1,30 @@
 """Import DAQ time series (CSV, MATLAB .mat) into contract MCAP recordings.
 
-A YAML mapping (example: ``examples/daq_mapping.yaml``) gives the time (``time: {column:
-t, unit: s}`` or ``{rate: HZ}``, optional ``start_time``) and, per topic, which column or
-variable feeds which field (:data:`FIELDS`), with its ``unit`` (``contract.units.INPUT_UNITS``)
-and optional calibration ``scale``. Errors name the mapping entry, the column and what was
-expected.
+A YAML mapping (examples: ``examples/daq_mapping.yaml``, ``examples/torsion_mapping.yaml``)
+gives the time (``time: {column: t, unit: s}`` or ``{rate: HZ}``, optional ``start_time``)
+and, per topic, which column (or ``expr``: arithmetic of columns, :func:`evaluate`) feeds
+which field (:data:`FIELDS`), with its ``unit`` (``contract.units.INPUT_UNITS``; a CSV may
+give it in a units row) and optional calibration ``scale``. Every other column is carried
+as ``/daq/<name>`` (``contract.DAQ_TOPIC``) unless listed under ``ignore``; ``extra`` names
+and converts such channels. Errors name the mapping entry, the column and what was expected.
+
+Size: one import (read, check every entry, write) is one path through this module.
 """
 from __future__ import annotations
 
+import ast
 import csv
 import datetime as _dt
 import math
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Mapping, Optional
 
 import numpy as np
 import yaml
 
-from drill_twin.contract import CONTRACT, TOPICS
+from drill_twin.contract import CONTRACT, DAQ_PREFIX, DAQ_TOPIC, TOPICS
 from drill_twin.contract.messages import encoder
 from drill_twin.contract.units import INPUT_UNITS as UNITS, NS_PER_S, quantity
 from drill_twin.errors import DrillTwinError
@@ -51,13 +57,15 @@ class Table:
     """Columns of a DAQ file as float arrays of equal length.
 
     ``duplicates``: column names the file has more than once (refused when used);
-    ``skipped``: variables that are not numeric vectors, with what they are (.mat).
+    ``skipped``: variables that are not numeric vectors, with what they are (.mat);
+    ``units``: column -> unit given by the file (a CSV units row).
     """
 
     columns: dict[str, np.ndarray]
     source: str
     duplicates: frozenset = frozenset()
     skipped: Mapping[str, str] = field(default_factory=dict)
+    units: Mapping[str, str] = field(default_factory=dict)
 
     def get(self, name: Any, where: str) -> np.ndarray:
         if isinstance(name, (int, float)) and not isinstance(name, bool):
@@ -76,7 +84,7 @@ class Table:
 
 
 def read_csv(path: Path) -> Table:
-    """A CSV with one header row of column names; numbers only below it."""
+    """A CSV with a header row of column names, optionally a row of units, then numbers."""
     try:
         # utf-8-sig: Excel's "CSV UTF-8" starts with a byte-order mark
         with open(path, newline='', encoding='utf-8-sig') as f:
@@ -91,7 +99,7 @@ def read_csv(path: Path) -> Table:
             if not header:
                 raise ImportFailed(f'{path}: empty CSV file (expected a header row)')
             names = [h.strip() for h in header]
-            rows = []
+            rows, units = [], {}
             for lineno, row in enumerate(reader, start=2):
                 if not row or all(not c.strip() for c in row):
                     continue
@@ -101,6 +109,10 @@ def read_csv(path: Path) -> Table:
                 try:
                     rows.append([float(c) for c in row])
                 except ValueError:
+                    if not rows and not units and not any(_is_number(c) for c in row):
+                        units = {n: u.strip().strip('[]()') for n, u in zip(names, row)
+                                 if u.strip()}
+                        continue        # a units row below the names (LabVIEW, DIAdem...)
                     raise ImportFailed(f'{path}, line {lineno}: not a number in '
                                        f'{_short(row)}') from None
     except OSError as exc:
@@ -114,7 +126,15 @@ def read_csv(path: Path) -> Table:
         raise ImportFailed(f'{path}: no data rows below the header')
     data = np.array(rows, dtype=float)
     dups = frozenset(n for n in names if names.count(n) > 1)
-    return Table({n: data[:, i] for i, n in enumerate(names)}, str(path), dups)
+    return Table({n: data[:, i] for i, n in enumerate(names)}, str(path), dups, units=units)
+
+
+def _is_number(text: str) -> bool:
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True
 
 
 def _short(row: list[str], limit: int = 200) -> str:
@@ -174,9 +194,13 @@ def load_mapping(path: str | Path) -> dict[str, Any]:
     return dict(tree)
 
 
-def _factor(where: str, spec: Mapping[str, Any], kind: str) -> float:
-    unit = spec.get('unit')
+def _factor(where: str, spec: Mapping[str, Any], kind: str,
+            file_unit: Optional[str] = None) -> float:
+    unit = spec.get('unit', file_unit)
     table = UNITS[kind]
+    if file_unit is not None and unit != file_unit:
+        raise ImportFailed(f"{where}: unit {unit!r} disagrees with the file's unit "
+                           f'{file_unit!r} for that column')
     if unit is not None and not isinstance(unit, str):
         raise ImportFailed(f'{where}: unit {unit!r} must be a string; allowed for '
                            f'{kind}: {", ".join(table)}')
@@ -223,7 +247,8 @@ def _time_ns(mapping: Mapping[str, Any], table: Table, n: int) -> np.ndarray:
     if col is None:
         raise ImportFailed('time: give either column (with unit) or rate')
     with np.errstate(over='ignore', invalid='ignore'):
-        t = table.get(col, 'time.column') * _factor('time', spec, 'time')
+        t = table.get(col, 'time.column') * _factor('time', spec, 'time',
+                                                    table.units.get(str(col)))
     if not np.all(np.isfinite(t)):
         bad = int(np.nonzero(~np.isfinite(t))[0][0])
         raise ImportFailed(f'time column {col!r}: non-finite value at row {bad}')
@@ -247,12 +272,135 @@ def _check_stamps(start_ns: int, span_ns: float, where: str) -> None:
             '(1970-01-01 .. 2038-01-19, the range of a ROS 2 stamp)')
 
 
-def convert(table: Table, mapping: Mapping[str, Any]) -> dict[str, dict[str, np.ndarray]]:
-    """Validate the mapping against the table; return SI arrays per topic and field."""
+#: expression nodes :func:`evaluate` accepts, and what each binary operator does
+_BINARY = {ast.Add: np.add, ast.Sub: np.subtract, ast.Mult: np.multiply, ast.Div: np.divide}
+_QUOTED = re.compile(r'`([^`]+)`')
+
+
+def evaluate(expr: Any, table: Table, where: str) -> tuple[np.ndarray, list[str]]:
+    """Evaluate a column expression: column names, numbers, ``+ - * /``, parentheses.
+
+    A name that is not a Python identifier is written in backquotes (```bit speed```).
+    The text is parsed with :mod:`ast` and only those node types are walked (no eval).
+
+    Returns
+    -------
+    values, columns : ndarray, list of str
+        The result per row (in the columns' file units) and the columns it reads.
+    """
+    if not isinstance(expr, str) or not expr.strip():
+        raise ImportFailed(f'{where}: expr {expr!r} must be a non-empty string')
+    quoted: list[str] = []
+
+    def hold(m: re.Match) -> str:
+        quoted.append(m.group(1))
+        return f'_col{len(quoted) - 1}_'
+    try:
+        tree = ast.parse(_QUOTED.sub(hold, expr).strip(), mode='eval')
+    except SyntaxError as exc:
+        raise ImportFailed(f'{where}: expr {expr!r} is not valid ({exc.msg})') from None
+    used: list[str] = []
+
+    def walk(node: ast.AST) -> Any:
+        if isinstance(node, ast.BinOp) and type(node.op) in _BINARY:
+            return _BINARY[type(node.op)](walk(node.left), walk(node.right))
+        if isinstance(node, ast.UnaryOp) and isinstance(node.op, (ast.USub, ast.UAdd)):
+            value = walk(node.operand)
+            return -value if isinstance(node.op, ast.USub) else value
+        if isinstance(node, ast.Constant) and isinstance(node.value, (int, float)) \
+                and not isinstance(node.value, bool):
+            return float(node.value)
+        if isinstance(node, ast.Name):
+            m = re.fullmatch(r'_col(\d+)_', node.id)
+            name = quoted[int(m.group(1))] if m else node.id
+            used.append(name)
+            return table.get(name, where)
+        raise ImportFailed(f'{where}: {ast.unparse(node)!r} is not allowed in expr {expr!r} '
+                           '(allowed: column names, numbers, + - * / and parentheses)')
+    with np.errstate(all='ignore'):
+        try:
+            values = walk(tree.body)
+        except ValueError:           # numpy: operands could not be broadcast together
+            raise ImportFailed(f'{where}: expr {expr!r} combines columns of unequal '
+                               'lengths') from None
+    if not used:
+        raise ImportFailed(f'{where}: expr {expr!r} reads no column')
+    return np.broadcast_to(np.asarray(values, dtype=float), table.get(used[0], where).shape), used
+
+
+def _source(table: Table, spec: Any, where: str) -> tuple[np.ndarray, list[str], Optional[str]]:
+    """(values, columns read, the file's unit of a single column) of a field spec."""
+    if not isinstance(spec, Mapping) or ('column' in spec) == ('expr' in spec):
+        raise ImportFailed(f'{where}: expected {{column: NAME, unit: UNIT}} or '
+                           f'{{expr: EXPRESSION, unit: UNIT}}')
+    if 'expr' in spec:
+        values, used = evaluate(spec['expr'], table, where)
+        return values, used, None
+    values = table.get(spec['column'], where)
+    name = str(spec['column'])
+    return values, [name], table.units.get(name)
+
+
+def _to_si(where: str, values: np.ndarray, factor: float) -> np.ndarray:
+    if not np.all(np.isfinite(values)):
+        bad = int(np.nonzero(~np.isfinite(values))[0][0])
+        raise ImportFailed(f'{where}: non-finite value at row {bad}')
+    with np.errstate(over='ignore', invalid='ignore'):
+        si = values * factor
+    if not np.all(np.isfinite(si)):
+        bad = int(np.nonzero(~np.isfinite(si))[0][0])
+        raise ImportFailed(f'{where}: value {float(values[bad])!r} at row {bad} overflows in '
+                           f'the conversion to SI (x {factor:g})')
+    return si
+
+
+def _any_unit(where: str, spec: Mapping[str, Any], file_unit: Optional[str]) -> float:
+    """Factor to SI of an extra channel: a unit of INPUT_UNITS, or none (values as they are)."""
+    kinds = [k for k, t in UNITS.items() if spec.get('unit', file_unit) in t]
+    if kinds or 'unit' in spec:
+        return _factor(where, spec, kinds[0] if kinds else 'time', file_unit)
+    return 1.0
+
+
+def daq_topic(name: str) -> str:
+    """``/daq/<name>`` with the characters a ROS name does not allow replaced by ``_``."""
+    clean = re.sub(r'[^A-Za-z0-9_]', '_', name.strip()).strip('_') or 'channel'
+    return DAQ_PREFIX + ('c' + clean if clean[0].isdigit() else clean)
+
+
+@dataclass
+class Prepared:
+    """A checked import: SI arrays per topic and field, stamps in ns, extra channels.
+
+    ``extras``: ``/daq/<name>`` topic -> values; ``carried``: column -> topic for the
+    columns no mapping entry names (carried unconverted unless the file gives a unit);
+    ``ignored``: columns the mapping's ``ignore`` list drops; ``skipped``: variables of
+    the file that are not columns (.mat scalars, matrices), with what they are.
+    """
+
+    data: dict[str, dict[str, np.ndarray]]
+    t_ns: np.ndarray
+    extras: dict[str, np.ndarray] = field(default_factory=dict)
+    carried: dict[str, str] = field(default_factory=dict)
+    ignored: list[str] = field(default_factory=list)
+    skipped: Mapping[str, str] = field(default_factory=dict)
+
+
+def _names(mapping: Mapping[str, Any], key: str) -> list[str]:
+    value = mapping.get(key) or []
+    if not isinstance(value, (list, tuple)) or not all(
+            isinstance(v, (str, int, float)) for v in value):
+        raise ImportFailed(f'{key}: expected a list of column names')
+    return [str(v) for v in value]
+
+
+def convert(table: Table, mapping: Mapping[str, Any]) -> Prepared:
+    """Validate the mapping against the table; return SI arrays per topic and field and
+    the extra channels (stamps not yet set: see :func:`prepare`)."""
     topics = mapping['topics']
     if not isinstance(topics, Mapping) or not topics:
         raise ImportFailed('topics: expected a mapping of topic -> fields')
-    used = []
+    used: list[str] = []
     out: dict[str, dict[str, np.ndarray]] = {}
     for topic, fields in topics.items():
         if topic not in FIELDS:
@@ -270,74 +418,103 @@ def convert(table: Table, mapping: Mapping[str, Any]) -> dict[str, dict[str, np.
             if name not in FIELDS[topic]:
                 raise ImportFailed(f'{where}: unknown field (allowed: '
                                    f'{", ".join(FIELDS[topic])}, frame_id)')
-            if not isinstance(spec, Mapping) or 'column' not in spec:
-                raise ImportFailed(f'{where}: expected {{column: NAME, unit: UNIT}}')
-            values = table.get(spec['column'], where)
-            used.append(str(spec['column']))
+            values, cols, file_unit = _source(table, spec, where)
+            used += cols
             column = CONTRACT[topic].column(FIELDS[topic][name])
-            factor = _factor(where, spec, quantity(column.unit))
-            if not np.all(np.isfinite(values)):
-                bad = int(np.nonzero(~np.isfinite(values))[0][0])
-                raise ImportFailed(f'{where}: column {spec["column"]!r} has a non-finite '
-                                   f'value at row {bad}')
-            with np.errstate(over='ignore', invalid='ignore'):
-                si = values * factor
-            if not np.all(np.isfinite(si)):
-                bad = int(np.nonzero(~np.isfinite(si))[0][0])
-                raise ImportFailed(f'{where}: column {spec["column"]!r} value '
-                                   f'{float(values[bad])!r} at row {bad} overflows in the '
-                                   f'conversion to SI (x {factor:g})')
-            out[topic][name] = si
+            factor = _factor(where, spec, quantity(column.unit), file_unit)
+            out[topic][name] = _to_si(f'{where} ({spec.get("column", spec.get("expr"))!r})',
+                                      values, factor)
         if not out[topic]:
             raise ImportFailed(f'{topic}: no fields mapped (allowed: '
                                f'{", ".join(FIELDS[topic])})')
     time_col = mapping['time'].get('column') if isinstance(mapping['time'], Mapping) else None
-    names = used + ([str(time_col)] if isinstance(time_col, (str, int, float)) else [])
-    sizes = {n: table.columns[n].size for n in names if n in table.columns}
+    used += [str(time_col)] if isinstance(time_col, (str, int, float)) else []
+    prep = Prepared(out, np.zeros(0, np.int64), ignored=_names(mapping, 'ignore'),
+                    skipped=table.skipped)
+    for name in prep.ignored:
+        table.get(name, 'ignore')
+    extra = mapping.get('extra') or {}
+    if not isinstance(extra, Mapping):
+        raise ImportFailed('extra: expected a mapping of channel name -> column spec')
+    specs = dict(extra)
+    for col in table.columns:
+        if col not in used and col not in prep.ignored and col not in specs and not any(
+                isinstance(s, Mapping) and s.get('column') == col for s in extra.values()):
+            specs[col] = {'column': col}
+            prep.carried[col] = daq_topic(col)
+    for name, spec in specs.items():
+        where = f'extra.{name}'
+        values, cols, file_unit = _source(table, spec, where)
+        used += cols
+        topic = daq_topic(str(name))
+        if topic in prep.extras:
+            raise ImportFailed(f'{where}: two channels are carried as {topic}; name them '
+                               'under extra')
+        prep.extras[topic] = _to_si(where, values, _any_unit(where, spec, file_unit))
+    sizes = {n: table.columns[n].size for n in used if n in table.columns}
     if len(set(sizes.values())) > 1:
         listing = ', '.join(f'{n}: {s}' for n, s in sizes.items())
         raise ImportFailed(f'{table.source}: columns have unequal lengths ({listing})')
-    return out
+    return prep
 
 
-def prepare(path: str | Path, mapping: Mapping[str, Any]
-            ) -> tuple[dict[str, dict[str, np.ndarray]], np.ndarray]:
-    """Read and check everything: (SI arrays per topic and field, stamps in ns)."""
+def prepare(path: str | Path, mapping: Mapping[str, Any]) -> Prepared:
+    """Read and check everything (every error before an output file opens)."""
     table = read_table(path)
     try:
-        data = convert(table, mapping)
-        n = len(next(iter(next(iter(data.values())).values())))
-        return data, _time_ns(mapping, table, n)
+        prep = convert(table, mapping)
+        n = len(next(iter(next(iter(prep.data.values())).values())))
+        prep.t_ns = _time_ns(mapping, table, n)
+        return prep
     except ImportFailed as exc:  # name the file in every message
         if table.source in str(exc):
             raise
         raise ImportFailed(f'{table.source}: {exc}') from None
 
 
+def integrate(t_ns: np.ndarray, rate: np.ndarray) -> np.ndarray:
+    """Trapezoidal integral of ``rate`` over ``t_ns`` (ns), 0 at the first sample."""
+    dt = np.diff(t_ns) * 1e-9
+    return np.concatenate([[0.0], np.cumsum(0.5 * (rate[1:] + rate[:-1]) * dt)])
+
+
+#: angles integrated from their rate when a mapping gives only the rate
+INTEGRATED = {'/drive/state': ('position', 'velocity'), '/rig/truth': ('twist', 'twist_rate')}
+
+
 def import_file(path: str | Path, mapping: Mapping[str, Any], sink,
-                prepared: tuple | None = None) -> dict[str, int]:
-    """Convert a DAQ file into contract messages written to ``sink``; returns counts."""
-    data, t_ns = prepared or prepare(path, mapping)
+                prepared: Optional[Prepared] = None) -> dict[str, int]:
+    """Convert a DAQ file into contract messages written to ``sink``; returns counts.
+
+    A ``/rig/truth`` field the mapping leaves out is NaN (not measured), another
+    topic's is 0. The drive angle and the twist are integrated from their rates when
+    only the rates are mapped (relative to the first sample: a DAQ gives no initial angle).
+    """
+    prep = prepared or prepare(path, mapping)
+    t_ns = prep.t_ns
     n = t_ns.size
     counts: dict[str, int] = {}
     topics = mapping['topics']
-    for topic, fields in data.items():
+    for topic, fields in prep.data.items():
         sink.add_channel(topic, TOPICS[topic])
         spec = topics[topic]
         frame = spec.get('frame_id') if isinstance(spec, Mapping) and \
             topic in FRAME_FROM_MAPPING else None
-        if topic == '/drive/state' and 'position' not in fields and 'velocity' in fields:
-            dt = np.diff(t_ns) * 1e-9
-            w = fields['velocity']
-            fields['position'] = np.concatenate([[0.0], np.cumsum(0.5 * (w[1:] + w[:-1]) * dt)])
-        # every importable field is written; one the mapping leaves out is 0
+        angle, rate = INTEGRATED.get(topic, (None, None))
+        if angle and angle not in fields and rate in fields:
+            fields[angle] = integrate(t_ns, fields[rate])
         names = list(FIELDS[topic])
-        block = np.zeros((n, len(names)))
+        block = np.full((n, len(names)), np.nan if topic == '/rig/truth' else 0.0)
         for k, name in enumerate(names):
             if name in fields:
                 block[:, k] = fields[name]
         encode = encoder(topic, [FIELDS[topic][name] for name in names], frame)
         for ts, row in zip(t_ns.tolist(), block.tolist()):
             sink.write(topic, encode(ts, row), ts, ts)
+        counts[topic] = n
+    for topic, values in prep.extras.items():
+        sink.add_channel(topic, DAQ_TOPIC.type)
+        for ts, v in zip(t_ns.tolist(), values.tolist()):
+            sink.write(topic, {'data': v}, ts, ts)
         counts[topic] = n
     return counts
