@@ -48,3 +48,25 @@ sensors:
   accel_resolution: 0.0             # accelerometer quantisation step (0: none) [m/s^2] [0, inf) -- choice
   torque_noise: 0.0001              # strain-gauge torque noise std [N*m] [0, inf) -- choice
   torque_resolution: 0.0            # torque quantisation step (0: none) [N*m] [0, inf) -- choice
+estimator:
+  enabled: true                     # twin assimilates /rig/accel and /rig/torque (false: open-loop prediction from the drive) [bool] (-inf, inf) -- choice
+  accel_noise: 0.0003               # process noise: white lateral acceleration density out of contact [m/s^2/sqrt(Hz)] (0, 100] -- tuned: bench_twin_tracking
+  contact_accel_noise: 0.003        # process noise: lateral acceleration density in stator contact (penalty model, least certain) [m/s^2/sqrt(Hz)] (0, 100] -- tuned: bench_twin_tracking
+  torsion_noise: 0.1                # process noise: white torsional acceleration density [rad/s^2/sqrt(Hz)] (0, 1000] -- tuned: NIS consistency at 50 and 100 rpm
+  unbalance_walk: 2.0e-05           # random walk of m e cos psi and m e sin psi [kg*m/sqrt(s)] [0, 1] -- choice: 1 % of m e in ~3 s
+  damping_walk: 0.002               # random walk of the mud damping D [N*s/m/sqrt(s)] [0, 10] -- choice
+  stiffness_walk: 0.02              # random walk of the lateral stiffness k_l [N/m/sqrt(s)] [0, 100] -- choice
+  estimate_damping: true            # augment the mud damping D [bool] (-inf, inf) -- choice
+  estimate_stiffness: true          # augment the stiffness k_l [bool] (-inf, inf) -- choice
+  position_std: 0.01                # initial std of x and y (prior: centred rotor) [m] (0, 1] -- choice: about the radial clearance
+  velocity_std: 0.2                 # initial std of xdot and ydot [m/s] (0, 100] -- choice
+  twist_std: 0.2                    # initial std of the twist beta - phi [rad] (0, 10] -- choice
+  spin_std: 1.0                     # initial std of betadot - omega_d [rad/s] (0, 100] -- choice
+  unbalance_std: 0.001              # prior std of m e cos psi and m e sin psi [kg*m] (0, 1] -- choice: 30 % of the nominal m e
+  damping_std: 0.05                 # prior std of the mud damping D [N*s/m] (0, 100] -- choice
+  stiffness_std: 2.0                # prior std of the lateral stiffness k_l [N/m] (0, 1000] -- choice
+  gate: 30.0                        # innovation gate: NIS above it rejects the sample [-] (0, inf) -- chi-square(3) at p = 1e-6
+  nis_window: 200                   # samples per NIS consistency window [samples] [2, 1e+06] -- choice
+  divergence_ratio: 20.0            # mean NIS/dof of a window that counts as bad [-] (1, inf) -- choice
+  divergence_windows: 5             # consecutive bad NIS windows that reset the filter [-] [1, 1000] -- choice
+  measurement_timeout: 0.25         # longest wait for /rig/accel and /rig/torque before predicting without them [s] [0, 10] -- choice

@@ -255,8 +255,72 @@ class Sensors(_Section):
                                   desc='torque quantisation step (0: none)', source='choice')
 
 
+@dataclass(frozen=True)
+class Estimator(_Section):
+    """The twin's state and parameter estimator (docs/design.md, "Estimation")."""
+
+    _name = 'estimator'
+    enabled: bool = param_field(True, 'bool', desc='twin assimilates /rig/accel and /rig/torque '
+                                '(false: open-loop prediction from the drive)', source='choice')
+    accel_noise: float = param_field(3.0e-4, 'm/s^2/sqrt(Hz)', 0.0, 100.0, lo_open=True,
+                                     desc='process noise: white lateral acceleration density '
+                                     'out of contact', source='tuned: bench_twin_tracking')
+    contact_accel_noise: float = param_field(3.0e-3, 'm/s^2/sqrt(Hz)', 0.0, 100.0,
+                                             lo_open=True,
+                                             desc='process noise: lateral acceleration density '
+                                             'in stator contact (penalty model, least certain)',
+                                             source='tuned: bench_twin_tracking')
+    torsion_noise: float = param_field(0.1, 'rad/s^2/sqrt(Hz)', 0.0, 1000.0, lo_open=True,
+                                       desc='process noise: white torsional acceleration density',
+                                       source='tuned: NIS consistency at 50 and 100 rpm')
+    unbalance_walk: float = param_field(2.0e-5, 'kg*m/sqrt(s)', 0.0, 1.0,
+                                        desc='random walk of m e cos psi and m e sin psi',
+                                        source='choice: 1 % of m e in ~3 s')
+    damping_walk: float = param_field(2.0e-3, 'N*s/m/sqrt(s)', 0.0, 10.0,
+                                      desc='random walk of the mud damping D',
+                                      source='choice')
+    stiffness_walk: float = param_field(0.02, 'N/m/sqrt(s)', 0.0, 100.0,
+                                        desc='random walk of the lateral stiffness k_l',
+                                        source='choice')
+    estimate_damping: bool = param_field(True, 'bool', desc='augment the mud damping D',
+                                         source='choice')
+    estimate_stiffness: bool = param_field(True, 'bool', desc='augment the stiffness k_l',
+                                           source='choice')
+    position_std: float = param_field(0.01, 'm', 0.0, 1.0, lo_open=True,
+                                      desc='initial std of x and y (prior: centred rotor)',
+                                      source='choice: about the radial clearance')
+    velocity_std: float = param_field(0.2, 'm/s', 0.0, 100.0, lo_open=True,
+                                      desc='initial std of xdot and ydot', source='choice')
+    twist_std: float = param_field(0.2, 'rad', 0.0, 10.0, lo_open=True,
+                                   desc='initial std of the twist beta - phi', source='choice')
+    spin_std: float = param_field(1.0, 'rad/s', 0.0, 100.0, lo_open=True,
+                                  desc='initial std of betadot - omega_d', source='choice')
+    unbalance_std: float = param_field(1.0e-3, 'kg*m', 0.0, 1.0, lo_open=True,
+                                       desc='prior std of m e cos psi and m e sin psi',
+                                       source='choice: 30 % of the nominal m e')
+    damping_std: float = param_field(0.05, 'N*s/m', 0.0, 100.0, lo_open=True,
+                                     desc='prior std of the mud damping D', source='choice')
+    stiffness_std: float = param_field(2.0, 'N/m', 0.0, 1000.0, lo_open=True,
+                                       desc='prior std of the lateral stiffness k_l',
+                                       source='choice')
+    gate: float = param_field(30.0, '-', 0.0, lo_open=True,
+                              desc='innovation gate: NIS above it rejects the sample',
+                              source='chi-square(3) at p = 1e-6')
+    nis_window: int = param_field(200, 'samples', 2, 1000000,
+                                  desc='samples per NIS consistency window', source='choice')
+    divergence_ratio: float = param_field(20.0, '-', 1.0, lo_open=True,
+                                          desc='mean NIS/dof of a window that counts as bad',
+                                          source='choice')
+    divergence_windows: int = param_field(5, '-', 1, 1000,
+                                          desc='consecutive bad NIS windows that reset the '
+                                          'filter', source='choice')
+    measurement_timeout: float = param_field(0.25, 's', 0.0, 10.0,
+                                             desc='longest wait for /rig/accel and /rig/torque '
+                                             'before predicting without them', source='choice')
+
+
 SECTIONS: tuple[type, ...] = (Rotor, Unbalance, Stator, Shaft, Contact, Mud, Drive, Initial,
-                              Solver, Sensors)
+                              Solver, Sensors, Estimator)
 
 
 @dataclass(frozen=True)
@@ -273,6 +337,7 @@ class Config:
     initial: Initial = field(default_factory=Initial)
     solver: Solver = field(default_factory=Solver)
     sensors: Sensors = field(default_factory=Sensors)
+    estimator: Estimator = field(default_factory=Estimator)
 
     def __post_init__(self) -> None:
         radius = self.rotor.diameter / 2

@@ -135,7 +135,7 @@ def test_twin_follows_a_drive_speed_change(lab):
 
 
 def test_twin_prediction_matches_the_rig_with_the_same_parameters(lab):
-    """Same parameters, same /drive/state messages -> the same trajectory.
+    """Open loop: same parameters, same /drive/state messages -> the same trajectory.
 
     Both models start at rest in exact equilibrium (so it does not matter which tick
     each started on), integrate on the same epoch-aligned sample grid and take the drive
@@ -148,7 +148,7 @@ def test_twin_prediction_matches_the_rig_with_the_same_parameters(lab):
     lab.add(ServoDriveNode, params=ENABLED)
     # a generous drive_timeout keeps a loaded CI machine from switching one of them to
     # the hold-last-speed fallback, the one path where their inputs could differ
-    same = {**AT_REST, 'drive_timeout': 5.0}
+    same = {**AT_REST, 'drive_timeout': 5.0, 'estimator.enabled': False}
     rig = lab.add(RigNode, params=same)
     twin = lab.add(TwinNode, params=same)
     dry = lab.add(TwinNode, params={**same, 'mud.enabled': False}, namespace='dry',

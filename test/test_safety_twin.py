@@ -29,6 +29,7 @@ from drill_twin.nodes.twin import TwinNode  # noqa: E402
 
 MS = 1_000_000
 ALONE = {'drive_timeout': 0.2}        # no drive: after 0.2 s the twin holds 0 rad/s
+OPEN_LOOP = {'estimator.enabled': False}  # the model itself diverges, not the filter
 
 
 def collect(node, msg_type, topic, depth=5000):
@@ -52,7 +53,7 @@ def radius(msgs) -> np.ndarray:
 # -- divergence -------------------------------------------------------------------------
 def test_a_parameter_that_blows_up_the_model_is_reported_and_recovered(lab):
     """shaft.lateral_stiffness = 1e15 N/m is in range (0, inf) but RK4-unstable at 5e-4 s."""
-    twin = lab.add(TwinNode, params=ALONE)
+    twin = lab.add(TwinNode, params={**ALONE, **OPEN_LOOP})
     probe = lab.probe()
     states = collect(probe, JointState, 'twin/state')
     perf = collect(probe, DiagnosticArray, 'twin/performance', 20)
@@ -79,7 +80,7 @@ def test_a_runaway_state_is_discarded_and_restarted_at_rest_at_the_drive_speed(l
     # a soft stator (in range) keeps the injected far-out state finite: only the radius
     # bound can catch it
     lab.add(ServoDriveNode, params={'enabled_on_start': True})
-    twin = lab.add(TwinNode, params={'contact.stiffness': 1e-3})
+    twin = lab.add(TwinNode, params={'contact.stiffness': 1e-3, **OPEN_LOOP})
     probe = lab.probe()
     states = collect(probe, JointState, 'twin/state')
     perf = collect(probe, DiagnosticArray, 'twin/performance', 20)
@@ -107,7 +108,7 @@ def test_a_runaway_state_is_discarded_and_restarted_at_rest_at_the_drive_speed(l
 
 
 def test_an_arithmetic_error_in_the_kernel_counts_as_a_divergence(lab, monkeypatch):
-    twin = lab.add(TwinNode, params=ALONE)
+    twin = lab.add(TwinNode, params={**ALONE, **OPEN_LOOP})
     states = collect(lab.probe(), JointState, 'twin/state')
     assert lab.spin_until(lambda: len(states) > 100, 5.0)
     real = twin.model.advance

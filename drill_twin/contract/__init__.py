@@ -13,6 +13,8 @@ from typing import Optional
 
 ROTOR_JOINTS: tuple[str, str, str] = ('rotor_x', 'rotor_y', 'rotor_twist')
 DRIVE_JOINT = 'top_drive'
+#: joints of /twin/innovation: the measured components
+INNOVATION_JOINTS: tuple[str, str, str] = ('accel_x', 'accel_y', 'shaft_torque')
 STATOR_FRAME = 'stator'
 CHUCK_FRAME = 'chuck'
 #: frame of the strain gauge (/rig/torque)
@@ -120,6 +122,12 @@ CONTRACT: dict[str, Topic] = {t.name: t for t in (
     Topic('/twin/contact_force', _WRENCH, 'stator contact force; torque.z = friction '
           'torque on the rotor', STATOR_FRAME,
           _wrench(fx='contact_fx', fy='contact_fy', tz='contact_torque')),
+    Topic('/twin/innovation', _JS, 'estimator innovations z - h(x) (position), their std '
+          '(velocity), NIS, dof and gated flag (effort); frame: sensors.accel_frame',
+          STATOR_FRAME, _joints(INNOVATION_JOINTS, ('nu_ax', 'm/s^2'), ('nu_ay', 'm/s^2'),
+                                ('nu_tq', 'N*m'), ('std_ax', 'm/s^2'), ('std_ay', 'm/s^2'),
+                                ('std_tq', 'N*m'), ('nis', '-'), ('dof', '-'), ('gated', '-')),
+          INNOVATION_JOINTS),
 )}
 
 #: the rig's internal sample bus (layout: ``contract.samples``; not one of the TOPICS readers load)

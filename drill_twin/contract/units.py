@@ -22,6 +22,7 @@ INPUT_UNITS: dict[str, dict[str, float]] = {
     'angular_velocity': {'rad/s': 1.0, 'rpm': RPM, 'Hz': 2 * math.pi, 'deg/s': math.pi / 180},
     'torque': {'N*m': 1.0, 'N*mm': 1e-3},
     'force': {'N': 1.0, 'kN': 1e3},
+    'dimensionless': {'-': 1.0},
 }
 
 

@@ -288,7 +288,7 @@ class ModelNode(Node):
                     f'no /drive/state for {self.params["drive_timeout"]:g} s: '
                     f'holding {self.track.latest_omega:g} rad/s')
         horizon = min(now, latest) if fresh else now
-        k_horizon = self.sample_index(horizon)
+        k_horizon = self.limit_horizon(self.sample_index(horizon), now)
         if now - self.model_time_ns > self.params['max_backlog'] * NS_PER_S:
             k_new = max(self._k, k_horizon - self.block)
             if k_new > self._k:
@@ -323,6 +323,10 @@ class ModelNode(Node):
         st.worst_latency_s = max(st.worst_latency_s, latency)
         if compute > self.tick_period:
             st.overruns += 1
+
+    def limit_horizon(self, k_horizon: int, now_ns: int) -> int:
+        """The newest sample to integrate this tick (a subclass waits for its inputs)."""
+        return k_horizon
 
     def publish_block(self, times_ns: np.ndarray, out: Outputs) -> None:
         """Publish one block of samples (``times_ns``: int64 stamps). Subclasses override."""

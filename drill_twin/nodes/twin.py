@@ -1,27 +1,40 @@
-"""The real-time digital twin: the same model as the rig, following the measured drive.
+"""The real-time digital twin: the rig's model following the measured drive, assimilating
+the accelerometer and the strain gauge (docs/design.md, "Estimation").
 
 ``ros2 run drill_twin twin [--ros-args --params-file twin.yaml -p publish_rate:=100.0]``
+(``-p estimator.enabled:=false``: open-loop prediction).
 """
 from __future__ import annotations
 
 import math
+import time
 from typing import Any, Mapping
 
 import numpy as np
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from geometry_msgs.msg import WrenchStamped
+from sensor_msgs.msg import Imu
 
 from drill_twin.config import param_metadata
 from drill_twin.contract.messages import model_block, model_columns
+from drill_twin.contract.stamps import set_stamp, stamp_to_ns
+from drill_twin.contract.units import NS_PER_S
+from drill_twin.model.estimator import FAILED, INNOVATION_NAMES, OK, Estimator
 from drill_twin.model.rotor import Outputs
 from drill_twin.model.sensors import true_acceleration
 from drill_twin.nodes.model_node import ModelNode
 from drill_twin.nodes.messages import TopicWriter
-from drill_twin.nodes.qos import stream_qos
+from drill_twin.nodes.qos import reliable, stream_qos
 from drill_twin.nodes.runtime import run_nodes
 
 #: twin topics written from the model outputs (``Column.source`` in the contract)
 MODEL_TOPICS = ('/twin/state', '/twin/mud_force', '/twin/contact_force')
 #: the lowest non-zero twin publish rate, Hz
 MIN_PUBLISH_RATE = 0.01
+#: why a /rig/accel or /rig/torque message is refused (counted in /twin/performance)
+MEASUREMENT_DROPS = ('nan', 'duplicate', 'late', 'off_grid', 'wrong_frame')
+#: a change of these keys restarts the filter from its (new) prior
+PRIOR_SECTIONS = ('estimator.', 'unbalance.', 'mud.', 'shaft.')
 
 
 def decimation_problem(publish_rate: float, rate: float) -> str | None:
@@ -46,22 +59,30 @@ def decimation_problem(publish_rate: float, rate: float) -> str | None:
 
 
 class TwinNode(ModelNode):
-    """Real-time twin of the rig: predicts rotor motion, accelerometer reading and forces.
+    """Real-time twin of the rig: estimates rotor motion, forces and parameters.
 
-    Same model, same parameter set and same drive following as :class:`RigNode` (so the
-    prediction equals the rig's truth when the parameters agree); kernels are compiled
-    (or loaded from the numba cache) in the constructor, before the first tick.
+    Same model, same parameter set and same drive following as :class:`RigNode`. With
+    ``estimator.enabled`` (default) a cubature Kalman filter
+    (:class:`~drill_twin.model.estimator.Estimator`) corrects the state and tracks m*e, its
+    phase, D and k_l from ``/rig/accel`` and ``/rig/torque``, waiting at most
+    ``estimator.measurement_timeout`` for them (then predicting without). Without it the
+    twin is the open-loop prediction. Kernels are compiled (or loaded from the numba cache)
+    in the constructor, before the first tick.
 
     Subscribes
     ----------
     drive/state : sensor_msgs/JointState
+    rig/accel : sensor_msgs/Imu (x, y and their variances from the covariance diagonal)
+    rig/torque : geometry_msgs/WrenchStamped (torque.z; variance from ``sensors.torque_*``)
+        Refused (counted): NaN, a duplicate or an already filtered sample, a stamp off the
+        sample grid, an accelerometer frame other than ``sensors.accel_frame``.
 
     Publishes
     ---------
     (at ``publish_rate``; stamps = sample times)
 
     twin/state : sensor_msgs/JointState
-        Same joints and units as ``/rig/truth``.
+        Same joints and units as ``/rig/truth``: the estimate (the prediction when open loop).
     twin/accel : sensor_msgs/Imu
         What the accelerometer should read, noise-free, in ``sensors.accel_frame``
         ('stator' or 'chuck'); orientation and angular velocity unused (covariance[0] =
@@ -71,15 +92,22 @@ class TwinNode(ModelNode):
         Muszynska mud force, force.x/.y in N, frame 'stator'.
     twin/contact_force : geometry_msgs/WrenchStamped
         Stator contact force, force.x/.y in N; torque.z = friction torque on the rotor N*m.
+    twin/innovation : sensor_msgs/JointState (assimilating only)
+        Innovations, their std, NIS, dof and gated flag (contract table).
+    twin/parameters : diagnostic_msgs/DiagnosticArray, 1 Hz (assimilating only)
+        Per estimated parameter ``P``: keys P, P.std, P.unit, P.prior, P.prior_std,
+        P.informed; stamp = sample time of the estimate.
     twin/performance : diagnostic_msgs/DiagnosticArray, 1 Hz
         Level ERROR after a divergence, WARN on a stale drive, dropped drive samples,
-        backlog skips or falling behind; the values of :meth:`ModelNode.performance`.
-    Services: twin/reset (std_srvs/Trigger) restarts the model at the current drive state.
+        backlog skips, falling behind or a filter reset; the values of :meth:`performance`.
+    Services: twin/reset (std_srvs/Trigger) restarts the model (and the filter, from its
+    prior) at the current drive state.
 
     Parameters
     ----------
-    as for the rig, and ``publish_rate`` (Hz, 0 = the DAQ rate ``sensors.rate``): every
-    N-th sample is published; a rate that is not ``sensors.rate``/N is refused, not rounded.
+    as for the rig (``estimator.*`` included), and ``publish_rate`` (Hz, 0 = the DAQ rate
+    ``sensors.rate``): every N-th sample is published; a rate that is not
+    ``sensors.rate``/N is refused, not rounded.
     """
 
     prefix = 'twin'
@@ -93,11 +121,36 @@ class TwinNode(ModelNode):
         qos = stream_qos(self.rate)
         self._writers = {t: TopicWriter(self, t, qos, model_columns(t)) for t in MODEL_TOPICS}
         self._accel = TopicWriter(self, '/twin/accel', qos, ('ax', 'ay'))
+        self._innovation = TopicWriter(self, '/twin/innovation', qos, INNOVATION_NAMES)
+        self._params_pub = self.create_publisher(DiagnosticArray, 'twin/parameters',
+                                                 reliable(10))
+        self.estimator = Estimator(self.cfg, self.rate)
+        self._innov = np.empty((0, len(INNOVATION_NAMES)))
+        self._meas: dict[int, list[float]] = {}
+        self._meas_latest = [None, None]        # (index, arrival ns) per stream
+        self.meas_dropped = dict.fromkeys(MEASUREMENT_DROPS, 0)
+        self._filter_s = 0.0
+        self._window_resets = 0
+        self._nis = [0.0, 0.0]                 # NIS and dof sums of the window
+        self.create_subscription(Imu, 'rig/accel', self._on_accel, qos)
+        self.create_subscription(WrenchStamped, 'rig/torque', self._on_torque, qos)
+        self.create_timer(1.0, self._publish_parameters)
         self._set_decimation()
         self.published = 0
+        mode = ('assimilating /rig/accel and /rig/torque' if self.assimilating
+                else 'open loop')
         self.get_logger().info(
             f'twin at {self.rate:g} Hz ({self.model.nsub} RK4 steps/sample), publishing at '
-            f'{self.rate / self._every:g} Hz; following /drive/state')
+            f'{self.rate / self._every:g} Hz; following /drive/state, {mode}')
+
+    @property
+    def assimilating(self) -> bool:
+        """True when the filter runs (``estimator.enabled``)."""
+        return bool(self.cfg.estimator.enabled)
+
+    @property
+    def drive_speed(self) -> float:
+        return float(self.estimator.drive[1]) if self.assimilating else self.model.drive_speed
 
     def _check_params(self, values: Mapping[str, Any]) -> str | None:
         reason = super()._check_params(values)
@@ -110,16 +163,131 @@ class TwinNode(ModelNode):
         self._every = max(1, int(round(self.rate / rate)))  # exact: _check_params
 
     def _on_params(self, changed: dict[str, Any]) -> None:
+        was = self.assimilating
         super()._on_params(changed)
+        self.estimator.configure(self.cfg)
+        if self.assimilating != was:
+            self._started = False  # restart in the new mode at the drive state
+        elif any(k.startswith(PRIOR_SECTIONS) for k in changed):
+            self.estimator.reset(*self.estimator.drive)  # the new values are the prior
         if 'publish_rate' in changed:
             self._set_decimation()
+
+    # -- measurements
+    def _measurement_index(self, stamp: Any, stream: int) -> int | None:
+        t_ns = stamp_to_ns(stamp)
+        k = self.sample_index(t_ns + int(self._period / 2))
+        if abs(t_ns - self.sample_time(k)) > self._period / 4:
+            return self._drop_measurement('off_grid')
+        latest = self._meas_latest[stream]
+        if latest is None or k > latest[0]:  # before the late check: the horizon waits
+            self._meas_latest[stream] = (k, self.get_clock().now().nanoseconds)
+        if self._started and k <= self._k:
+            return self._drop_measurement('late')
+        return k
+
+    def _drop_measurement(self, reason: str) -> None:
+        self.meas_dropped[reason] += 1
+        self.get_logger().warning(
+            f'measurement dropped ({reason}); {sum(self.meas_dropped.values())} so far',
+            throttle_duration_sec=5.0)
+        return None
+
+    def _store(self, k: int, values: dict[int, float]) -> None:
+        row = self._meas.setdefault(k, [math.nan] * 4)
+        if any(not math.isnan(row[i]) for i in values if i < 3):
+            self._drop_measurement('duplicate')
+            return
+        for i, v in values.items():
+            row[i] = v
+
+    def _on_accel(self, msg: Imu) -> None:
+        if not self.assimilating:
+            return
+        a = msg.linear_acceleration
+        if not (math.isfinite(a.x) and math.isfinite(a.y)):
+            self._drop_measurement('nan')
+            return
+        if msg.header.frame_id and msg.header.frame_id != self.cfg.sensors.accel_frame:
+            self._drop_measurement('wrong_frame')
+            return
+        k = self._measurement_index(msg.header.stamp, 0)
+        if k is not None:
+            var = float(msg.linear_acceleration_covariance[0])
+            self._store(k, {0: a.x, 1: a.y, 3: var if var > 0 and math.isfinite(var)
+                            else math.nan})
+
+    def _on_torque(self, msg: WrenchStamped) -> None:
+        if not self.assimilating:
+            return
+        tz = msg.wrench.torque.z
+        if not math.isfinite(tz):
+            self._drop_measurement('nan')
+            return
+        k = self._measurement_index(msg.header.stamp, 1)
+        if k is not None:
+            self._store(k, {2: tz})
+
+    def limit_horizon(self, k_horizon: int, now_ns: int) -> int:
+        """Wait (up to ``estimator.measurement_timeout``) for the measurement streams."""
+        if not self.assimilating:
+            return k_horizon
+        timeout = self.cfg.estimator.measurement_timeout * NS_PER_S
+        for latest in self._meas_latest:
+            if latest is not None and now_ns - latest[1] <= timeout:
+                k_horizon = min(k_horizon, max(latest[0], self._k))
+        return k_horizon
+
+    # -- model
+    def _start(self, k: int) -> None:
+        super()._start(k)
+        phi, omega = self._track_at(k)
+        self.estimator.reset(phi, omega)
+        for old in [i for i in self._meas if i <= k]:
+            del self._meas[old]
+
+    def _advance(self, n: int, omega: np.ndarray) -> Outputs | None:
+        if not self.assimilating:
+            return super()._advance(n, omega)
+        c0 = time.process_time()
+        s = self.cfg.sensors
+        z = np.full((n, 3), np.nan)
+        r = np.tile([s.accel_noise ** 2 + s.accel_resolution ** 2 / 12] * 2
+                    + [self.estimator.torque_variance], (n, 1))
+        for i in range(n):
+            row = self._meas.pop(self._k + 1 + i, None)
+            if row is not None:
+                z[i] = row[:3]
+                if not math.isnan(row[3]):
+                    r[i, :2] = row[3]
+        for old in [i for i in self._meas if i <= self._k]:
+            del self._meas[old]
+        res = self.estimator.step(omega, z, r)
+        failed = int((res.status == FAILED).sum())
+        if failed:
+            st = self.stats
+            st.diverged += failed
+            st.window_diverged += failed
+            st.last_divergence = 'filter state not finite'
+        if res.reset:
+            self._window_resets += 1
+            self.get_logger().warning(
+                f'filter reset to its prior ({self.estimator.counters.last_reset}); '
+                f'{self.estimator.counters.resets} so far', throttle_duration_sec=2.0)
+        self._innov = res.innovation
+        used = res.status == OK
+        self._nis[0] += float(res.innovation[used, 6].sum())
+        self._nis[1] += float(res.innovation[used, 7].sum())
+        self._filter_s += time.process_time() - c0
+        return res.outputs
 
     def publish_block(self, times_ns: np.ndarray, out: Outputs) -> None:
         k_first = self._k - len(out) + 1           # epoch sample index of row 0
         first = (-k_first) % self._every            # first row with index % every == 0
         if first >= len(out):
             return
-        rows = slice(first, None, self._every)
+        rows = np.arange(first, len(out), self._every)
+        rows = rows[np.isfinite(out.data[rows]).all(axis=1)]  # a failed filter sample: none
         t_ns = times_ns[rows]
         for topic, writer in self._writers.items():
             writer.publish(t_ns, model_block(topic, out)[rows])
@@ -127,6 +295,65 @@ class TwinNode(ModelNode):
         frame = self.cfg.sensors.accel_frame
         self._accel.set_fields(frame)
         self._accel.publish(t_ns, true_acceleration(out, frame)[rows])
+        if self.assimilating and len(self._innov) == len(out):
+            self._innovation.set_fields(frame)
+            self._innovation.publish(t_ns, self._innov[rows])
+
+    # -- diagnostics
+    def performance(self) -> dict[str, float]:
+        perf = super().performance()
+        c = self.estimator.counters
+        perf.update({
+            'assimilating': float(self.assimilating),
+            'nis_mean': self._nis[0] / self._nis[1] if self._nis[1] else 0.0,
+            'nis_windows': float(c.nis_windows),
+            'nis_windows_in_band': float(c.nis_windows_in_band),
+            'updates': float(c.updates), 'gated': float(c.gated),
+            'predict_only': float(c.predict_only),
+            'measurements_dropped': float(sum(self.meas_dropped.values())),
+            **{f'measurements_dropped_{k}': float(v) for k, v in self.meas_dropped.items()},
+            'filter_resets': float(c.resets), 'filter_compute_s': self._filter_s})
+        return perf
+
+    def _status(self, perf: dict[str, float]) -> tuple[bytes, str]:
+        level, message = super()._status(perf)
+        if self._window_resets and level != DiagnosticStatus.ERROR:
+            extra = (f'filter reset {self._window_resets} time(s) '
+                     f'({self.estimator.counters.last_reset})')
+            message = extra if level == DiagnosticStatus.OK else f'{message}; {extra}'
+            level = DiagnosticStatus.WARN
+        return level, message
+
+    def _publish_performance(self) -> None:
+        super()._publish_performance()
+        self._window_resets = 0
+        self._filter_s = 0.0
+        self._nis = [0.0, 0.0]
+
+    def _publish_parameters(self) -> None:
+        if not self.assimilating or not self._started:
+            return
+        params = self.estimator.parameters()
+        status = DiagnosticStatus(name='twin: parameters', hardware_id='twin',
+                                  level=DiagnosticStatus.OK)
+        informed = [k for k, v in params.items() if v['informed']]
+        prior = [k for k, v in params.items() if not v['informed']]
+        status.message = (f'informed: {", ".join(informed) or "none"}; '
+                          f'at prior: {", ".join(prior) or "none"}')
+        values = []
+        for key, v in params.items():
+            values += [KeyValue(key=key, value=f'{v["value"]:.9g}'),
+                       KeyValue(key=f'{key}.std', value=f'{v["std"]:.9g}'),
+                       KeyValue(key=f'{key}.unit', value=v['unit']),
+                       KeyValue(key=f'{key}.prior', value=f'{v["prior"]:.9g}'),
+                       KeyValue(key=f'{key}.prior_std', value=f'{v["prior_std"]:.9g}'),
+                       KeyValue(key=f'{key}.informed', value='true' if v['informed']
+                                else 'false')]
+        status.values = values
+        msg = DiagnosticArray(status=[status])
+        set_stamp(msg.header.stamp, self.model_time_ns)
+        self._params_pub.publish(msg)
+        self.last_parameters = params
 
 
 def main(args: list[str] | None = None) -> int:
