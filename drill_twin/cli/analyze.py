@@ -4,12 +4,17 @@
 
     drill-twin analyze FILE.mcap --out DIR [--compare OTHER.mcap] [--start S] [--end S]
                        [--skip S] [--cutoff HZ] [--order N] [--clearance M]
+    drill-twin analyze A.mcap B.mcap ... | --campaign DIR --out DIR [--serial | --scheduler
+                       ADDR] [--workers N] [--no-progress]
 
 Writes ``orbit.png``, ``time_histories.png``, ``forces.png``, ``psd.png`` (and
 ``spectrogram.png`` when the drive speed varies), ``summary.json`` and ``report.md`` into
 DIR and prints the key numbers. ``--start``/``--end`` (s from the recording start) apply
-to both files. Errors (missing, unreadable or non-MCAP file, an empty window, a bad
-setting) end with one line and exit status 2.
+to both files. Several recordings (or ``--campaign``: each given path, a directory's
+recordings) are a campaign: one report per recording in ``DIR/<name>/`` and the table
+``DIR/campaign.csv``, run on Dask (:mod:`drill_twin.studies.campaign`). Errors (missing,
+unreadable or non-MCAP file, an empty window, a bad setting) end with one line and exit
+status 2; in a campaign, a failed recording is a row with its error.
 """
 from __future__ import annotations
 
@@ -36,7 +41,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         description='Analyse a ROS 2 MCAP recording as in the paper: 3rd-order Butterworth '
         'low-pass at 20 Hz applied zero-phase (offline), Welch PSD, orbit metrics, mud and '
         'contact forces; write figures, summary.json and report.md.')
-    p.add_argument('file', metavar='FILE.mcap', help='recording (simulate, recorder, rosbag2)')
+    p.add_argument('file', nargs='+', metavar='FILE.mcap',
+                   help='recording (simulate, recorder, rosbag2); several: a campaign')
     p.add_argument('--out', required=True, metavar='DIR', help='output directory')
     p.add_argument('--compare', metavar='OTHER.mcap',
                    help='second recording laid side by side (e.g. 100 rpm vs 50 rpm)')
@@ -54,6 +60,16 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument('--clearance', type=positive_float, metavar='M',
                    help='radial clearance for the orbit plot, m (default: configuration, '
                    '0.015)')
+    p.add_argument('--campaign', action='store_true', help='analyse each recording on its '
+                   'own (a directory: its .mcap files and bags), with a table of all')
+    mode = p.add_mutually_exclusive_group()
+    mode.add_argument('--serial', action='store_true',
+                      help='campaign: one recording after another')
+    mode.add_argument('--scheduler', metavar='ADDRESS',
+                      help='campaign: an existing Dask scheduler, e.g. tcp://10.0.0.5:8786')
+    p.add_argument('--workers', type=int, metavar='N',
+                   help='campaign: local Dask cluster size (default: one process per core)')
+    p.add_argument('--no-progress', action='store_true', help='campaign: no progress bar')
     p.set_defaults(func=cmd_analyze)
 
 
@@ -70,8 +86,30 @@ def cmd_analyze(args: argparse.Namespace) -> int:
     out = Path(args.out)
     if out.exists() and not out.is_dir():     # before minutes of loading, not after
         raise AnalysisError(f'output {args.out!r} exists and is not a directory')
-    analyze_to_report([args.file] + ([args.compare] if args.compare else []), args.out,
+    if args.campaign or len(args.file) > 1:
+        if args.compare:
+            raise AnalysisError('--compare takes one FILE, not a campaign of recordings')
+        return _campaign(args, settings)
+    analyze_to_report(args.file + ([args.compare] if args.compare else []), args.out,
                       settings, args.start, args.end)
+    return 0
+
+
+def _campaign(args: argparse.Namespace, settings) -> int:
+    from drill_twin.cli.progress import ProgressBar
+    from drill_twin.studies.campaign import campaign_recordings, run_campaign, TABLE_NAME
+    recordings = campaign_recordings(args.file)
+    with ProgressBar(len(recordings), 'analyze', 'recording',
+                     disable=args.no_progress) as bar:
+        rows = run_campaign(recordings, args.out, settings, args.start, args.end,
+                            mode='serial' if args.serial else 'dask', workers=args.workers,
+                            scheduler=args.scheduler,
+                            progress=lambda done, total: bar.update_to(done))
+    failed = [r for r in rows if r['status'] != 'ok']
+    for r in failed:
+        print(f'{r["recording"]}: failed: {r["error"]}')
+    print(f'{len(rows) - len(failed)} of {len(rows)} recordings analysed; table: '
+          f'{Path(args.out) / TABLE_NAME}')
     return 0
 
 

@@ -21,9 +21,10 @@ from drill_twin.contract import TOPICS
 from drill_twin.contract.stamps import seconds_to_ns
 from drill_twin.contract.units import NS_PER_S
 from drill_twin.errors import AnalysisError
-from drill_twin.recording.extract import DatasetWarning, read_decoded, read_raw
+from drill_twin.recording.columnar import read_columnar
+from drill_twin.recording.extract import DatasetWarning, read_decoded
 from drill_twin.recording.format import PathLike
-from drill_twin.recording.reader import resolve_recording
+from drill_twin.recording.reader import channel_spans, resolve_recording, Source
 from drill_twin.recording.summary import summary
 
 #: An interval longer than this many median intervals is a gap (a lost sample or more).
@@ -241,6 +242,28 @@ def _order(t: NDArray[np.int64], cols: dict[str, FloatArray]
     return t, cols, reordered, n_dup
 
 
+def _span(path: str) -> dict[str, Any]:
+    """Message count, first and last log time (ns), and per topic the same, of one file.
+
+    From the statistics and message indexes of an indexed file, else :func:`summary`.
+    """
+    src = Source(path)
+    try:
+        stats = src.summary.statistics if src.summary is not None else None
+        spans = channel_spans(src) if stats is not None and stats.message_count else None
+        if spans is not None:
+            topics = {}
+            for cid, channel in src.summary.channels.items():
+                n, lo, hi = spans.get(cid, (0, None, None))
+                topics[channel.topic] = {'count': stats.channel_message_counts.get(cid, n),
+                                         'start_ns': lo, 'end_ns': hi}
+            return {'message_count': stats.message_count, 'start_ns': stats.message_start_time,
+                    'end_ns': stats.message_end_time, 'topics': topics}
+    finally:
+        src.close()
+    return summary(path)
+
+
 def _warn_list(sink: list[str], message: str) -> None:
     warnings.warn(DatasetWarning(message), stacklevel=3)
     sink.append(message)
@@ -298,7 +321,7 @@ def load_recording(path: PathLike, start_s: Optional[float] = None,
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter('always')
         files = resolve_recording(path)
-        infos = [summary(f) for f in files]
+        infos = [_span(f) for f in files]
         infos = [i for i in infos if i['start_ns'] is not None and i['message_count']]
         if not infos:
             raise AnalysisError(f'{path} holds no messages')
@@ -314,7 +337,7 @@ def load_recording(path: PathLike, start_s: Optional[float] = None,
         start_ns = None if start_s is None else t_first + seconds_to_ns(w0)
         # end is exclusive in iter_messages: keep the last message of the recording
         end_ns = None if end_s is None or end_s > duration_s else t_first + seconds_to_ns(w1)
-        collectors = (read_raw if fast else read_decoded)(files, wanted, start_ns, end_ns)
+        collectors = (read_columnar if fast else read_decoded)(files, wanted, start_ns, end_ns)
     for w in caught:
         text = str(w.message)
         if text not in log:

@@ -14,6 +14,8 @@ import struct
 from typing import Any, BinaryIO, Optional
 import zlib
 
+import numpy as np
+
 from mcap.data_stream import ReadDataStream
 from mcap.opcode import Opcode
 from mcap.reader import SeekingReader
@@ -309,6 +311,34 @@ def resolve_recording(path: PathLike) -> list[str]:
     if not files:
         raise RecordingError(f'{path}: a directory without .mcap files or metadata.yaml')
     return files
+
+
+def channel_spans(src: Source) -> Optional[dict[int, tuple[int, int, int]]]:
+    """``{channel id: (count, first, last log time in ns)}`` from an indexed file's message
+    indexes, read as arrays; None if there is no summary or a message index is missing or
+    does not parse (:func:`~drill_twin.recording.summary.summary` then says why)."""
+    if src.summary is None or not all(i.message_index_offsets
+                                      for i in src.summary.chunk_indexes):
+        return None
+    found: dict[int, list] = {}
+    for index in src.summary.chunk_indexes:
+        start = index.chunk_start_offset + index.chunk_length
+        block = os.pread(src.file.fileno(), index.message_index_length, start)
+        for channel_id, offset in index.message_index_offsets.items():
+            at = offset - start
+            head = block[at:at + 15] if at >= 0 else b''
+            if len(head) < 15 or head[0] != Opcode.MESSAGE_INDEX:
+                return None
+            length, cid, n = struct.unpack_from('<QHI', head, 1)
+            if cid != channel_id or n % 16 or length != 6 + n or at + 15 + n > len(block):
+                return None
+            if n:
+                times = np.frombuffer(block, dtype='<u8', count=n // 8, offset=at + 15)[::2]
+                entry = found.setdefault(channel_id, [0, [], []])
+                entry[0] += times.size
+                entry[1].append(int(times.min()))
+                entry[2].append(int(times.max()))
+    return {c: (n, min(lo), max(hi)) for c, (n, lo, hi) in found.items()}
 
 
 def iter_raw(path: PathLike, topics: Optional[Iterable[str]] = None,

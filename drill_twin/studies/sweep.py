@@ -7,6 +7,7 @@ reuses them. Cases run serially or on Dask; the model is deterministic, so both 
 """
 from __future__ import annotations
 
+import contextlib
 import csv
 import hashlib
 import itertools
@@ -249,8 +250,11 @@ def run_sweep(base: Config, grid_keys: Sequence[str], cases: Iterable[dict[str, 
     return [done[cid] for cid in ids]
 
 
-def _dask_map(base_map, cases, settings, workers, scheduler):
-    from dask.distributed import Client, LocalCluster, as_completed
+@contextlib.contextmanager
+def dask_client(workers: int | None = None, scheduler: str | None = None):
+    """A Dask ``(client, worker count)``: on ``scheduler`` (address), or on a local cluster
+    of ``workers`` single-threaded processes (default one per core), closed on exit."""
+    from dask.distributed import Client, LocalCluster
     cluster = None
     if scheduler:
         client = Client(scheduler)
@@ -260,7 +264,16 @@ def _dask_map(base_map, cases, settings, workers, scheduler):
                                dashboard_address=None, silence_logs=40)
         client = Client(cluster)
     try:
-        n_workers = max(1, len(client.scheduler_info().get('workers', {})) or (workers or 1))
+        yield client, max(1, len(client.scheduler_info().get('workers', {})) or (workers or 1))
+    finally:
+        client.close()
+        if cluster is not None:
+            cluster.close()
+
+
+def _dask_map(base_map, cases, settings, workers, scheduler):
+    from dask.distributed import as_completed
+    with dask_client(workers, scheduler) as (client, n_workers):
         # ~4 batches per worker: balances the load, amortises the per-task overhead
         size = max(1, math.ceil(len(cases) / (4 * n_workers)))
         batches = [cases[i:i + size] for i in range(0, len(cases), size)]
@@ -268,7 +281,3 @@ def _dask_map(base_map, cases, settings, workers, scheduler):
                    for b in batches]
         for fut in as_completed(futures):
             yield from fut.result()
-    finally:
-        client.close()
-        if cluster is not None:
-            cluster.close()
