@@ -3,7 +3,10 @@
 Runs the lab as a child process while a separate subscriber counts every per-sample topic;
 per topic, over the stamps both saw: expected (1 ms grid), recorded, received, lost;
 the twin's and rig's real-time factor and worst latency; the lab's CPU per wall second.
-Run: ``python bench/bench_lab.py [--duration 60]``. Figures: ``bench/README.md``.
+With ``--foxglove-client`` the lab also runs its Foxglove bridge and a WebSocket client
+(test/foxglove_client.py) subscribes to every channel: the recorder must still lose nothing.
+Run: ``python bench/bench_lab.py [--duration 60] [--foxglove-client]``. Figures:
+``bench/README.md``.
 """
 from __future__ import annotations
 
@@ -29,9 +32,45 @@ def _stamp(msg) -> int:
     return stamp_to_ns(msg.header.stamp)
 
 
+#: what the Foxglove client of --foxglove-client received, per topic
+FOXGLOVE_RECEIVED: dict[str, int] = {}
+
+
+def foxglove_port() -> int:
+    import socket
+    with socket.socket() as s:
+        s.bind(('127.0.0.1', 0))
+        return s.getsockname()[1]
+
+
+def attach_client(port: int, timeout: float, stop: threading.Event) -> None:
+    """Connect to the lab's bridge once it listens; subscribe to every channel as it appears."""
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / 'test'))
+    from foxglove_client import FoxgloveClient
+    end = time.monotonic() + timeout
+    client = None
+    while client is None and not stop.is_set() and time.monotonic() < end:
+        try:
+            client = FoxgloveClient(port)
+        except OSError:
+            time.sleep(0.2)
+    if client is None:
+        return
+    subscribed: set[str] = set()
+    while not stop.is_set():
+        for topic in set(client.channels) - subscribed:
+            client.subscribe(topic)
+            subscribed.add(topic)
+        time.sleep(0.2)
+    FOXGLOVE_RECEIVED.update({t: client.count(t) for t in subscribed})
+    client.close()
+
+
 def main() -> int:
     ap = arg_parser(__doc__)
     ap.add_argument('--duration', type=float, default=60.0)
+    ap.add_argument('--foxglove-client', action='store_true',
+                    help='run the lab with --foxglove and attach one client to every channel')
     args = ap.parse_args()
     isolate_ros(150, 50)
     import rclpy
@@ -60,12 +99,21 @@ def main() -> int:
     th.start()
     cmd = [sys.executable, '-m', 'drill_twin.cli.main', 'lab', '--duration', str(args.duration),
            '--speed-rpm', '100', '--record', str(rec), '--no-report']
+    fox = None
+    if args.foxglove_client:
+        port = foxglove_port()
+        cmd += ['--foxglove', str(port)]
+        fox = threading.Thread(target=attach_client, args=(port, args.duration + 60, stop),
+                               daemon=True)
+        fox.start()
     t0 = time.monotonic()
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     proc = run_cmd(cmd, timeout=args.duration + 120)
     wall = time.monotonic() - t0
     after = resource.getrusage(resource.RUSAGE_CHILDREN)
     stop.set()
+    if fox is not None:
+        fox.join(10)
     th.join(2)
     node.destroy_node()
     rclpy.try_shutdown(context=ctx)
@@ -96,6 +144,11 @@ def main() -> int:
         rtf = rtf[1:] or rtf
         print(f'{prefix}: real-time factor median {np.median(rtf):.4f} (min {min(rtf):.4f}), '
               f'worst output latency {1e3 * max(late):.1f} ms over {len(late)} windows')
+    if args.foxglove_client:
+        shown = ', '.join(f'{t} {n}' for t, n in sorted(FOXGLOVE_RECEIVED.items())
+                          if t in TOPICS)
+        print(f'Foxglove client attached: {sum(FOXGLOVE_RECEIVED.values())} messages over '
+              f'{len(FOXGLOVE_RECEIVED)} channels ({shown})')
     info = summary(rec)
     print(f'recording: {info["message_count"]} messages, {os.path.getsize(rec) / 1e6:.1f} MB, '
           f'indexed {info["indexed"]}; total lost {total_lost}')

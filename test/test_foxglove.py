@@ -16,6 +16,7 @@ from drill_twin.contract import CONTRACT, msgdefs
 from drill_twin.errors import ConfigError
 from drill_twin.nodes.foxglove_bridge import FoxgloveBridgeNode, parse_address
 from foxglove_client import FoxgloveClient
+from test_foreign_readers import foxglove as foxglove_js  # noqa: F401 - installs test/js
 
 LAYOUT = Path(__file__).resolve().parents[1] / 'config' / 'foxglove' / 'lab_layout.json'
 STORE = get_typestore(Stores.ROS2_JAZZY)
@@ -82,6 +83,21 @@ def test_topics_advertised_with_ros2msg_schemas_and_withdrawn(lab, bridge, clien
     assert '/rig/accel' not in bridge.served_topics
 
 
+def foxglove_decode(schema: str, payloads: list[bytes]) -> list[dict]:
+    """Decode with Foxglove's own ROS 2 readers (test/js/decode_cdr.mjs)."""
+    import base64
+    import shutil
+    import subprocess
+    script = Path(__file__).with_name('js') / 'decode_cdr.mjs'
+    text = json.dumps([{'schema': schema,
+                        'payloads': [base64.b64encode(p).decode() for p in payloads]}])
+    done = subprocess.run([shutil.which('node'), str(script)], input=text,
+                          capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    return json.loads(done.stdout)[0]
+
+
+@pytest.mark.usefixtures('foxglove_js')
 def test_1khz_stream_delivered_as_published_cdr(lab, bridge, clients):
     from sensor_msgs.msg import Imu
     from drill_twin.nodes.qos import stream_qos
@@ -113,6 +129,10 @@ def test_1khz_stream_delivered_as_published_cdr(lab, bridge, clients):
     xs = [m.linear_acceleration.x for m in decoded]
     assert xs == sorted(xs) and decoded[-1].header.frame_id == 'stator'
     assert all(m.header.stamp.nanosec == int(m.linear_acceleration.x) * 1000 for m in decoded)
+    # Foxglove's app decodes the channel natively from its advertised schema
+    native = foxglove_decode(client.channels['/rig/accel']['schema'], payloads[:200])
+    assert [m['linear_acceleration']['x'] for m in native] == xs[:200]
+    assert native[0]['header']['frame_id'] == 'stator'
 
 
 @pytest.mark.slow
