@@ -236,13 +236,19 @@ def test_layout_names_real_topics_and_fields():
     assert panels['DiagnosticSummary!diag']['topicToRender'] == '/diagnostics'
     orbit = [c for c in panels.values() if c.get('xAxisVal') == 'custom']
     assert orbit and all(c.get('axisScalesMode') == 'lockedScales' for c in orbit)
-    # the PSD row slices follow the layout of /analysis/psd (PSD_ROWS, row-major)
+    # the layout's scripts: the PSD rows are rows of /analysis/psd, and the plotted fields
+    # are fields the scripts output; the stator circle has the model's clearance
     from drill_twin.analysis.live import PSD_ROWS
-    v = layout['globalVariables']
-    n = v['psd_f_end'] + 1
-    for k, row in enumerate(('rig_x', 'rig_y', 'twin_x', 'twin_y'), start=1):
-        assert PSD_ROWS[k] == f'{row.replace("rig", "rig_accel").replace("twin", "twin_accel")}'
-        assert (v[f'psd_{row}_start'], v[f'psd_{row}_end']) == (k * n, (k + 1) * n - 1)
+    from drill_twin.config import Config
+    code = {re.search(r'output = "([^"]+)"', s['sourceCode']).group(1): s['sourceCode']
+            for s in layout['userNodes'].values()}
+    assert set(re.findall(r'row\("(\w+)"\)', code['/studio_script/psd'])) <= set(PSD_ROWS)
+    for path in paths:
+        topic, _, field = path.partition('.')
+        if topic in code:
+            assert re.search(rf'\b{re.sub(r"[[].*", "", field)}: number', code[topic]), path
+    radius = re.search(r'RADIUS = ([0-9.e-]+);', code['/studio_script/stator']).group(1)
+    assert float(radius) == Config().clearance
 
 
 def check_path(type_name: str, path: str, whole: str) -> None:
