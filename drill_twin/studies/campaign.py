@@ -95,12 +95,12 @@ def analyze_recording(path: str, out_dir: str, settings: Any, start: Optional[fl
 
 def _fmt(v: Any) -> Any:
     if isinstance(v, float):
-        return f'{v:.6g}'
+        return repr(v)                 # round-trips: the table holds what summary.json holds
     return '' if v is None else v
 
 
 def write_table(path: os.PathLike | str, rows: Sequence[dict[str, Any]]) -> None:
-    """The campaign table as CSV (:data:`COLUMNS`; empty cell: no value)."""
+    """The campaign table as CSV (:data:`COLUMNS`; empty cell: no value or a failed run)."""
     with open(path, 'w', newline='') as f:
         w = csv.DictWriter(f, fieldnames=COLUMNS, extrasaction='ignore')
         w.writeheader()
