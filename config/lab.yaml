@@ -14,9 +14,16 @@ servo_drive:
     drive.max_acceleration: 10.0
 rig:
   ros__parameters:
-    # the "true" apparatus: an unbalance a little off the nominal value the twin assumes,
-    # so the twin has a real mismatch to track (see the residuals on /analysis/metrics)
-    unbalance.radius: 0.052
+    # the "true" apparatus, off the nominal values the twin assumes (unbalance radius
+    # +10 %, mud damping -20 %, lateral stiffness +10 %): the twin's estimator tracks them
+    # (/twin/parameters) and its state follows the rig (residuals on /analysis/metrics)
+    unbalance.radius: 0.055
+    mud.damping: 0.08
+    shaft.lateral_stiffness: 9.9
 twin:
   ros__parameters:
     unbalance.radius: 0.05
+    mud.damping: 0.1
+    shaft.lateral_stiffness: 9.0
+    # the twin assimilates /rig/accel and /rig/torque; false: open-loop prediction
+    estimator.enabled: true

@@ -49,10 +49,10 @@ def test_twin_assimilates_by_default_and_publishes_the_estimator_topics(lab):
     # innovations: the three measured components, measured samples with finite std
     assert list(innov[-1].name) == list(INNOVATION_JOINTS)
     used = [m for m in innov if m.effort[1] > 0]
-    assert len(used) > 0.8 * len(innov) > 500
+    assert len(used) > 0.8 * len(innov) > 500, (len(used), len(innov))
     assert all(math.isfinite(v) and v > 0 for m in used[-100:] for v in m.velocity)
     nis = np.array([m.effort[0] / m.effort[1] for m in used[-500:]])
-    assert 0.2 < nis.mean() < 5.0            # consistent, not merely finite
+    assert 0.2 < nis.mean() < 5.0, nis.mean()  # consistent, not merely finite
     # the estimate follows the rig: same stamps, position within a millimetre
     by_stamp = {stamp_to_ns(m.header.stamp): m for m in truth}
     pairs = [(by_stamp[stamp_to_ns(m.header.stamp)], m) for m in states[-500:]
@@ -60,7 +60,7 @@ def test_twin_assimilates_by_default_and_publishes_the_estimator_topics(lab):
     assert len(pairs) > 300
     err = max(math.hypot(r.position[0] - s.position[0], r.position[1] - s.position[1])
               for r, s in pairs)
-    assert err < 1e-3
+    assert err < 1e-3, (err, twin.estimator.counters)
     # parameters with value, std, unit, prior, prior std and whether the data informed them
     p = _values(params[-1])
     for key in ('unbalance.me', 'unbalance.phase', 'unbalance.radius', 'mud.damping',
@@ -71,7 +71,7 @@ def test_twin_assimilates_by_default_and_publishes_the_estimator_topics(lab):
     assert p['unbalance.me.informed'] == 'true'
     assert float(p['unbalance.me.std']) < float(p['unbalance.me.prior_std'])
     v = {k: float(x) for k, x in _values(perf[-1]).items()}
-    assert v['assimilating'] == 1.0 and v['updates'] > 500 and v['filter_resets'] == 0
+    assert v['assimilating'] == 1.0 and v['updates'] > 500 and v['filter_resets'] == 0, v
 
 
 def test_open_loop_parameter_switches_the_filter_off(lab):

@@ -130,16 +130,21 @@ class Estimator:
         if old is not None and (len(old) != len(self.kinds) or (old != self.kinds).any()):
             self.reset(*self.drive)
 
-    def reset(self, angle: float, omega: float, reason: str = '') -> None:
+    def reset(self, angle: float, omega: float, reason: str = '', *,
+              keep_parameters: bool = False) -> None:
         """Back to the prior: rotor centred, untwisted, spinning with the drive at ``angle``
-        (rad), ``omega`` (rad/s); parameters at the twin's configured values.
+        (rad), ``omega`` (rad/s); parameters at the twin's configured values (or, with
+        ``keep_parameters``, at their current estimate and covariance).
 
         ``reason`` (non-empty) counts the reset as a divergence.
         """
+        kept = (self.mean[6:].copy(), self.cov[6:, 6:].copy()) if keep_parameters else None
         self.mean = self.prior_mean.copy()
         self.mean[2] = angle
         self.mean[5] = omega
         self.cov = np.diag(self.prior_std ** 2)
+        if kept is not None:
+            self.mean[6:], self.cov[6:, 6:] = kept
         self.drive = np.array([angle, omega], dtype=np.float64)
         self._window = [0, 0.0, 0, 0]  # samples, NIS sum, dof sum, gated
         self._bad_run = 0
@@ -147,10 +152,11 @@ class Estimator:
             self.counters.resets += 1
             self.counters.last_reset = reason
 
-    @property
-    def drive_angle(self) -> float:
-        """Drive angle at the newest filtered sample, rad."""
-        return float(self.drive[0])
+    def align_drive(self, angle: float) -> None:
+        """Set the drive angle (rad) of the newest sample, turning the rotor with it."""
+        delta = angle - self.drive[0]
+        self.drive[0] = angle
+        self.mean[2] += delta
 
     def step(self, omega: np.ndarray, z: np.ndarray, r: np.ndarray | None = None
              ) -> StepResult:

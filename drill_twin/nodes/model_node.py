@@ -289,7 +289,8 @@ class ModelNode(Node):
                     f'holding {self.track.latest_omega:g} rad/s')
         horizon = min(now, latest) if fresh else now
         k_horizon = self.limit_horizon(self.sample_index(horizon), now)
-        if now - self.model_time_ns > self.params['max_backlog'] * NS_PER_S:
+        if self.backlog_reference(now, k_horizon) - self.model_time_ns > \
+                self.params['max_backlog'] * NS_PER_S:
             k_new = max(self._k, k_horizon - self.block)
             if k_new > self._k:
                 st = self.stats
@@ -327,6 +328,10 @@ class ModelNode(Node):
     def limit_horizon(self, k_horizon: int, now_ns: int) -> int:
         """The newest sample to integrate this tick (a subclass waits for its inputs)."""
         return k_horizon
+
+    def backlog_reference(self, now_ns: int, k_horizon: int) -> int:
+        """The time a backlog is measured from (a subclass waiting for inputs: theirs)."""
+        return now_ns
 
     def publish_block(self, times_ns: np.ndarray, out: Outputs) -> None:
         """Publish one block of samples (``times_ns``: int64 stamps). Subclasses override."""

@@ -132,6 +132,7 @@ class TwinNode(ModelNode):
         self._filter_s = 0.0
         self._window_resets = 0
         self._nis = [0.0, 0.0]                 # NIS and dof sums of the window
+        self._filtered_k = 0                   # epoch index the filter state belongs to
         self.create_subscription(Imu, 'rig/accel', self._on_accel, qos)
         self.create_subscription(WrenchStamped, 'rig/torque', self._on_torque, qos)
         self.create_timer(1.0, self._publish_parameters)
@@ -238,11 +239,18 @@ class TwinNode(ModelNode):
                 k_horizon = min(k_horizon, max(latest[0], self._k))
         return k_horizon
 
+    def backlog_reference(self, now_ns: int, k_horizon: int) -> int:
+        """Waiting for the measurements is not a backlog: measured from their horizon."""
+        if not self.assimilating:
+            return now_ns
+        return min(now_ns, self.sample_time(k_horizon))
+
     # -- model
     def _start(self, k: int) -> None:
         super()._start(k)
         phi, omega = self._track_at(k)
         self.estimator.reset(phi, omega)
+        self._filtered_k = k
         for old in [i for i in self._meas if i <= k]:
             del self._meas[old]
 
@@ -250,6 +258,12 @@ class TwinNode(ModelNode):
         if not self.assimilating:
             return super()._advance(n, omega)
         c0 = time.process_time()
+        phi, omega0 = self._track_at(self._k)
+        if self._k != self._filtered_k:  # a skipped backlog: the state is stale, not the
+            self.estimator.reset(phi, omega0, keep_parameters=True)  # parameters
+        elif len(self.track):
+            self.estimator.align_drive(phi)  # the drive's own angle, not its integral
+        self._filtered_k = self._k + n
         s = self.cfg.sensors
         z = np.full((n, 3), np.nan)
         r = np.tile([s.accel_noise ** 2 + s.accel_resolution ** 2 / 12] * 2
