@@ -202,3 +202,71 @@ def test_record_replay_rerecord_keeps_messages_and_timing(lab, recording, tmp_pa
           f'{np.percentile(err, 99):.3f} ms, max {err.max():.2f} ms')
     assert np.median(err) < 0.5                       # ms
     assert np.sum(b) == pytest.approx(np.sum(a), rel=0.01)   # no drift over the run
+
+
+# -- begin only once the graph's subscriptions are matched ---------------------------------
+SUBSCRIBER = """
+import time, rclpy
+from rclpy.node import Node
+from sensor_msgs.msg import Imu
+from drill_twin.nodes.qos import reliable
+rclpy.init()
+node = Node('early_subscriber')
+got = []
+node.create_subscription(Imu, '/rig/accel', lambda m: got.append(m.header.stamp.sec),
+                         reliable(1000))
+print('ready', flush=True)
+end, last = time.monotonic() + 60, None
+while time.monotonic() < end and len(got) < 10000 and not (last and time.monotonic() - last > 3):
+    n = len(got)
+    rclpy.spin_once(node, timeout_sec=0.05)
+    last = time.monotonic() if len(got) > n else last
+print(len(got), min(got) if got else 0, flush=True)
+"""
+
+
+@pytest.fixture(scope='module')
+def future_accel(tmp_path_factory):
+    """A 10 s, 1 kHz /rig/accel recording imported from a DAQ CSV stamped in 2031."""
+    d = tmp_path_factory.mktemp('future')
+    t = np.arange(10_000) / 1000.0
+    np.savetxt(d / 'acc.csv', np.column_stack([t, np.sin(t), np.cos(t)]), delimiter=',',
+               header='t,ax,ay', comments='', fmt='%.6g')
+    (d / 'm.yaml').write_text('time: {column: t, unit: s}\nstart_time: 2031-05-01T00:00:00Z\n'
+                              'topics:\n  /rig/accel: {x: {column: ax, unit: g}, '
+                              'y: {column: ay, unit: g}}\n')
+    out = d / 'acc.mcap'
+    assert main(['import', str(d / 'acc.csv'), '--mapping', str(d / 'm.yaml'),
+                 '--out', str(out)]) == 0
+    return out
+
+
+@pytest.mark.slow
+def test_subscriber_running_before_the_replay_gets_every_message(future_accel):
+    import subprocess
+    import sys
+    sub = subprocess.Popen([sys.executable, '-c', SUBSCRIBER], stdout=subprocess.PIPE,
+                           text=True)
+    try:
+        assert sub.stdout.readline().strip() == 'ready'
+        time.sleep(2.0)                        # it runs (and is discovered) before us
+        assert main(['replay', str(future_accel), '--no-progress']) == 0
+        count, first_sec = map(int, sub.communicate(timeout=60)[0].split())
+    finally:
+        sub.kill()
+    assert count == 10_000
+    assert first_sec == 1935360000             # 2031-05-01T00:00:00Z: the first message
+
+
+def test_wait_for_subscribers_gives_up_with_a_log_line(lab, future_accel, capfd):
+    from drill_twin.nodes.replay import ReplayNode
+    node = lab.add(ReplayNode, params={'file': str(future_accel), 'wait_subscribers': 1,
+                                       'match_timeout': 0.3, 'delay': 0.2,
+                                       'duration': 0.05})
+    began = time.monotonic()
+    node.start()
+    assert lab.spin_until(node.finished.is_set, 10)
+    assert node.replayer.stats.published == {'/rig/accel': 50}
+    assert node.replayer.stats.first_publish - began >= 0.5        # timeout + delay
+    assert ('subscriptions not matched after 0.3 s: /rig/accel (0 of 1); publishing anyway'
+            in capfd.readouterr().err)

@@ -10,7 +10,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         'replay', help='republish a recording (MCAP or rosbag2 bag directory)',
         description='Republish the recorded topics with their original timing (the ROS '
         'executable `replay` does the same with -p parameters). Pause/resume: call the '
-        'service /replay/pause (std_srvs/SetBool).')
+        'service /replay/pause (std_srvs/SetBool). By default the first message goes out '
+        'once every subscription the ROS graph shows on a replayed topic is matched (at '
+        'most --match-timeout S, then it is logged and the replay begins).')
     p.add_argument('file', metavar='FILE', help='.mcap file or rosbag2 bag directory')
     p.add_argument('--rate', type=positive_float, default=1.0, help='speed factor')
     p.add_argument('--loop', action='store_true', help='start again at the end')
@@ -27,6 +29,14 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument('--timing', choices=('log', 'stamp'), default='log',
                    help='schedule by log time (default) or by header stamp')
     p.add_argument('--paused', action='store_true', help='start paused')
+    p.add_argument('--match-timeout', type=float, default=5.0, metavar='S',
+                   help='longest wait for the subscriptions the graph shows on the topics '
+                   'to match before the first message (default 5; 0: begin at once)')
+    p.add_argument('-w', '--wait-matching-subscriptions', type=int, default=0, metavar='N',
+                   help='also wait (within --match-timeout) for N matched subscriptions '
+                   'on every topic')
+    p.add_argument('-d', '--delay', type=float, default=0.0, metavar='S',
+                   help='sleep S seconds after the waits, before the first message')
     p.add_argument('--no-progress', action='store_true')
     p.set_defaults(func=cmd_replay)
 
@@ -40,7 +50,10 @@ def replay_parameters(args: argparse.Namespace) -> list:
               Parameter('duration', value=float(args.duration or 0.0)),
               Parameter('clock', value=bool(args.clock)),
               Parameter('timing', value=args.timing),
-              Parameter('start_paused', value=bool(args.paused))]
+              Parameter('start_paused', value=bool(args.paused)),
+              Parameter('match_timeout', value=float(args.match_timeout)),
+              Parameter('wait_subscribers', value=int(args.wait_matching_subscriptions)),
+              Parameter('delay', value=float(args.delay))]
     for name in ('topics', 'exclude', 'remap'):
         values = getattr(args, name) or []
         if values:

@@ -11,13 +11,18 @@ Parameters (read-only, :data:`REPLAY_PARAMETERS`): ``file`` (required: a ``.mcap
 a rosbag2 bag directory), ``rate`` (speed factor), ``loop``, ``start_offset`` and
 ``duration`` (s; 0 = to the end), ``topics`` / ``exclude`` (recorded names; empty = all /
 none), ``remap`` ('FROM:=TO'), ``clock`` and ``clock_period`` (s of wall time), ``timing``
-('log' or 'stamp'), ``start_paused``. Service ``/replay/pause`` (std_srvs/SetBool):
-data=true pauses, data=false resumes.
+('log' or 'stamp'), ``start_paused``, and when to begin: ``match_timeout`` (s, default 5:
+wait until every subscription the graph shows on a replayed topic is matched by its
+publisher; 0: begin at once), ``wait_subscribers`` (at least this many matched subscriptions
+per topic, as ``ros2 topic pub --wait-matching-subscriptions``), ``delay`` (s, rosbag2's
+``--delay``, after the waits). Service ``/replay/pause`` (std_srvs/SetBool): data=true
+pauses, data=false resumes.
 """
 from __future__ import annotations
 
 import sys
 import threading
+import time
 from typing import Optional
 
 from rclpy.node import Node
@@ -56,7 +61,21 @@ REPLAY_PARAMETERS = {
     'timing': ('log', param_metadata('-', choices=('log', 'stamp'), read_only=True,
                                      desc='schedule by log time or by header stamp')),
     'start_paused': (False, param_metadata('bool', desc='start paused', read_only=True)),
+    'match_timeout': (5.0, param_metadata('s', 0.0, 3600.0, read_only=True,
+                                          desc='longest wait for the subscriptions the graph '
+                                          'shows to match (0: begin at once)')),
+    'wait_subscribers': (0, param_metadata('-', 0, 1000, read_only=True,
+                                           desc='matched subscriptions per topic to wait for '
+                                           '(within match_timeout)')),
+    'delay': (0.0, param_metadata('s', 0.0, 3600.0, read_only=True,
+                                  desc='sleep after the waits, before the first message')),
 }
+
+#: A new node learns of running participants within one announcement period of Fast DDS
+#: (3 s; measured 0.01-2.3 s on a loaded host): a replay begins no sooner after the node was
+#: created (within match_timeout), and once the graph's subscriptions stayed matched SETTLE_S.
+DISCOVERY_S = 3.0
+SETTLE_S = 0.3
 
 
 class ReplayNode(Node):
@@ -64,6 +83,7 @@ class ReplayNode(Node):
 
     def __init__(self, **kwargs):
         super().__init__(kwargs.pop('node_name', 'replay'), **kwargs)
+        self._created = time.monotonic()
         self.params = NodeParameters(self, sections=(), extras=REPLAY_PARAMETERS)
         p = self.params.values
         if not p['file']:
@@ -97,11 +117,56 @@ class ReplayNode(Node):
             + (', loop' if options.loop else '') + (', /clock' if self._clock_pub else ''))
 
     def start(self) -> None:
-        """Begin publishing (from a thread of its own)."""
+        """Begin publishing (from a thread of its own) once :meth:`wait_for_matches`."""
         self._thread.start()
+
+    def unmatched(self) -> dict[str, tuple[int, int]]:
+        """Topics whose publisher matches fewer subscriptions than wanted: (matched, wanted).
+
+        Wanted: the subscriptions the graph shows on the topic (those of this node's own
+        context included), at least ``wait_subscribers``.
+        """
+        least = self.params.values['wait_subscribers']
+        out = {}
+        for topic, pub in self._pubs.items():
+            matched = pub.get_subscription_count()
+            wanted = max(least, self.count_subscribers(topic))
+            if matched < wanted:
+                out[topic] = (matched, wanted)
+        return out
+
+    def wait_for_matches(self) -> bool:
+        """Block until :meth:`unmatched` has been empty for ``SETTLE_S`` and the node is
+        ``DISCOVERY_S`` old (True), or ``match_timeout`` passed (False, logged with the
+        topics still unmatched)."""
+        timeout = self.params.values['match_timeout']
+        if timeout <= 0:
+            return True
+        began = time.monotonic()
+        known = self._created + min(DISCOVERY_S, timeout)
+        held = None
+        while not self.replayer.stopped:
+            now = time.monotonic()
+            missing = self.unmatched()
+            held = None if missing else (held or now)
+            if held is not None and ((now - held >= SETTLE_S and now >= known)
+                                     or now - began >= timeout):
+                return True
+            if now - began >= timeout and missing:
+                listing = ', '.join(f'{t} ({m} of {w})' for t, (m, w) in missing.items())
+                self.get_logger().warning(
+                    f'replay: subscriptions not matched after {timeout:g} s: '
+                    f'{listing or "none seen"}; publishing anyway')
+                return False
+            time.sleep(0.01)
+        return False
 
     def _run(self) -> None:
         try:
+            self.wait_for_matches()
+            end = time.monotonic() + self.params.values['delay']
+            while time.monotonic() < end and not self.replayer.stopped:
+                time.sleep(min(0.05, max(0.0, end - time.monotonic())))
             previous = sys.getswitchinterval()
             sys.setswitchinterval(0.0005)  # the reader thread yields the GIL sooner
             try:

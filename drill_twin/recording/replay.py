@@ -166,6 +166,10 @@ class Replayer:
     def paused(self) -> bool:
         return self._paused
 
+    @property
+    def stopped(self) -> bool:
+        return self._stop
+
     def pause(self) -> None:
         with self._cv:
             if not self._paused:
