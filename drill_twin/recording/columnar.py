@@ -41,15 +41,22 @@ def _u64(buf: NDArray[np.uint8], at: Int64Array) -> NDArray[np.uint64]:
     return _view(buf, '<u8')[at]
 
 
-def _rows_equal(buf: NDArray[np.uint8], at: Int64Array, ref: NDArray[np.uint8]) -> bool:
-    """True if the ``ref.size`` bytes at every offset ``at`` equal ``ref``."""
-    m = ref.size
-    if m < 8:
-        return bool((buf[at[:, None] + np.arange(m)] == ref).all())
-    steps = np.unique(np.r_[np.arange(0, m - 7, 8), m - 8])   # 8-byte words cover ref
-    want = np.array([int.from_bytes(ref[k:k + 8].tobytes(), 'little') for k in steps],
-                    dtype=np.uint64)
-    return bool((_view(buf, '<u8')[at[:, None] + steps] == want).all())
+def word_check(offset: int, ref: bytes) -> tuple[Int64Array, NDArray[np.uint64]]:
+    """``(byte offsets, 8-byte words)`` covering ``ref`` at ``offset`` (ref >= 8 bytes), or
+    ``(offsets, single bytes)`` for a shorter ``ref``: what :func:`rows_equal` compares."""
+    if len(ref) < 8:
+        return offset + np.arange(len(ref)), np.frombuffer(ref, np.uint8)
+    steps = np.unique(np.r_[np.arange(0, len(ref) - 7, 8), len(ref) - 8])
+    words = np.array([int.from_bytes(ref[k:k + 8], 'little') for k in steps], np.uint64)
+    return offset + steps, words
+
+
+def rows_equal(buf: NDArray[np.uint8], at: Int64Array,
+               check: tuple[Int64Array, NDArray[Any]]) -> bool:
+    """True if every message starting at ``at`` holds the :func:`word_check` bytes."""
+    steps, want = check
+    values = _view(buf, '<u8') if want.dtype == np.uint64 else buf
+    return bool((values[at[:, None] + steps] == want).all())
 
 
 def _walk(buf: NDArray[np.uint8]) -> tuple[Int64Array, Int64Array]:
@@ -203,9 +210,9 @@ class ColumnCollector(RawCollector):
         head = 8 if lay.stamped else 0
         base = lay.keep[-1][0] - head if len(lay.keep) > int(lay.stamped) else 0
         self.offsets = {c: (-1 if r < 0 else base + r) for c, r in self.columns.items()}
-        self.count_refs = [(base + r, np.frombuffer(ref, np.uint8)) for r, ref in lay.counts]
-        lo, hi = lay.check
-        self.check_ref = np.frombuffer(lay.ref, np.uint8) if hi > lo else None
+        self.checks = [word_check(base + r, ref) for r, ref in lay.counts]
+        if lay.check[1] > lay.check[0]:
+            self.checks.append(word_check(lay.check[0], lay.ref))
 
     def add_block(self, buf: NDArray[np.uint8], at: Int64Array, lengths: Int64Array,
                   logs: Int64Array) -> None:
@@ -214,12 +221,8 @@ class ColumnCollector(RawCollector):
             return
         lay = self.layout
         same = bool(np.all(lengths == lay.length))
-        checks = ([(lay.check[0], self.check_ref)] if self.check_ref is not None else []) \
-            + self.count_refs
-        for off, ref in checks:
-            if not same:
-                break
-            same = _rows_equal(buf, at + off, ref)
+        if same and not all(rows_equal(buf, at, check) for check in self.checks):
+            same = False
         if not same:
             self.ok = False               # layout changed: this topic goes through the decoder
             self.blocks, self.logs = [], []
