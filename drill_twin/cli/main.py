@@ -8,11 +8,12 @@ from __future__ import annotations
 import argparse
 import sys
 
-from drill_twin.cli import analyze, config, import_data, lab, paper, replay, simulate, sweep
+from drill_twin.cli import (analyze, calibrate, config, import_data, lab, paper, replay, simulate,
+                            sweep)
 from drill_twin.errors import DrillTwinError
 
 #: the subcommand modules, in the order of ``drill-twin --help``; each has ``add_parser``
-SUBCOMMANDS = (simulate, config, analyze, lab, replay, import_data, sweep, paper)
+SUBCOMMANDS = (simulate, config, analyze, calibrate, lab, replay, import_data, sweep, paper)
 
 
 def build_parser() -> argparse.ArgumentParser:
