@@ -241,8 +241,10 @@ class ColumnCollector(RawCollector):
         """(stamps or log times, log times, columns) in log-time order, ns and SI."""
         stamps = np.concatenate([b[0] for b in self.blocks])
         logs = np.concatenate([b[1] for b in self.blocks])
-        cols = {c: np.concatenate([b[2][c] for b in self.blocks]) for c in self.offsets}
-        self.blocks = []
+        cols = {}
+        for c in self.offsets:          # one column's blocks at a time beside the result
+            cols[c] = np.concatenate([b[2].pop(c) for b in self.blocks])
+        self.blocks, self.logs = [], [logs]
         if logs.size > 1 and np.any(np.diff(logs) < 0):   # the index reader's order
             order = np.argsort(logs, kind='stable')
             stamps, logs = stamps[order], logs[order]
