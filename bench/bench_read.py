@@ -5,8 +5,9 @@ the contract topics, ``load_recording`` (columns, time base, sampling flags), th
 library's Python reader iterating the messages without decoding, and rosbags decoding the
 contract topics (one run each for the slow readers); then the peak memory of
 ``load_recording`` in a fresh process (``ru_maxrss`` over the import baseline, and the
-tracemalloc peak) against the bytes of the decoded arrays. Run: ``python bench/bench_read.py [--duration 60]
-[--repeats 5] [--recording FILE.mcap]``. Figures: ``bench/README.md``.
+tracemalloc peak) against the bytes of the decoded arrays.
+Run: ``python bench/bench_read.py [--duration 60] [--repeats 5] [--recording FILE.mcap]``.
+Figures: ``bench/README.md``.
 """
 import contextlib
 import io
