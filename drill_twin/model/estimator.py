@@ -38,6 +38,8 @@ PARAMETER_UNITS = {'unbalance.me': 'kg*m', 'unbalance.phase': 'rad', 'unbalance.
                    'mud.damping': 'N*s/m', 'shaft.lateral_stiffness': 'N/m'}
 #: a parameter counts as informed when its std is below this fraction of its prior std
 INFORMED_RATIO = 0.9
+#: accelerometer samples a divergence reset fits the whirl it starts from to
+WHIRL_SAMPLES = 100
 
 
 @dataclass(frozen=True)
@@ -89,6 +91,7 @@ class Estimator:
                               'estimates m*e with m fixed; allowed range (0, inf) kg')
         self.sample_rate = float(sample_rate)
         self.counters = Counters()
+        self._recent: list[np.ndarray] = []
         self.configure(cfg)
         self.reset(0.0, 0.0)
 
@@ -124,6 +127,8 @@ class Estimator:
                                           for k in kinds]
         q[:, 6:, 6:] = np.diag(np.square(walks) * dt)
         self.q = q
+        #: samples after a reset without the gate (and without divergence windows)
+        self.burn_in = e.nis_window * e.divergence_windows
         self.chuck = cfg.sensors.accel_frame == 'chuck'
         s = cfg.sensors
         self.torque_variance = s.torque_noise ** 2 + s.torque_resolution ** 2 / 12
@@ -145,12 +150,48 @@ class Estimator:
         self.cov = np.diag(self.prior_std ** 2)
         if kept is not None:
             self.mean[6:], self.cov[6:, 6:] = kept
+        if reason:
+            self._whirl_start()
+        self._recent = []
         self.drive = np.array([angle, omega], dtype=np.float64)
         self._window = [0, 0.0, 0, 0]  # samples, NIS sum, dof sum, gated
         self._bad_run = 0
+        self._since_reset = 0
         if reason:
             self.counters.resets += 1
             self.counters.last_reset = reason
+
+    def _whirl_start(self) -> None:
+        """Start from the circular whirl the recent accelerometer readings describe.
+
+        For a whirl z = r e^(i w t) the acceleration is -w^2 z: w from the mean phase step
+        of a_x + i a_y, then z = -a / w^2 and dz/dt = i w z. Nothing when the readings do
+        not turn steadily (|w| below 0.5 rad/s or the steps scattered).
+        """
+        if len(self._recent) < 2:
+            return
+        a = np.concatenate(self._recent)[-WHIRL_SAMPLES:]
+        c = a[:, 0] + 1j * a[:, 1]
+        if self.chuck:  # chuck axes turn with beta ~ phi: back to the stator frame
+            c = c * np.exp(1j * a[:, 2])
+        c = c[np.isfinite(c)]
+        if len(c) < 16:
+            return
+        steps = np.angle(c[1:] * np.conj(c[:-1]))
+        w = float(np.mean(steps)) * self.sample_rate
+        if abs(w) < 0.5 or np.std(steps) > 0.5 * abs(np.mean(steps)):
+            return
+        z = -c[-1] / w ** 2
+        v = 1j * w * z
+        self.mean[[0, 1, 3, 4]] = z.real, z.imag, v.real, v.imag
+        std = min(self.cfg.estimator.position_std, 0.2 * abs(z) + 1e-4)
+        for i, sd in ((0, std), (1, std), (3, abs(w) * std), (4, abs(w) * std)):
+            self.cov[i, i] = sd ** 2
+
+    def _remember(self, z: np.ndarray, phi: np.ndarray) -> None:
+        self._recent.append(np.column_stack([z[:, :2], phi]))
+        while sum(len(r) for r in self._recent) > WHIRL_SAMPLES + len(self._recent[0]):
+            self._recent.pop(0)
 
     def align_drive(self, angle: float) -> None:
         """Set the drive angle (rad) of the newest sample, turning the rotor with it."""
@@ -185,9 +226,12 @@ class Estimator:
         status = np.empty(n, dtype=np.int64)
         e = self.cfg.estimator
         reset, k, retried = False, 0, -1
+        # no gate while converging from the prior: its first innovations are large
+        gate = e.gate if self._since_reset >= self.burn_in else math.inf
+        self._since_reset += n
         while k < n:
             k += U.ukf_block(self.mean, self.cov, self.q, self.params, self.kinds,
-                             self.prior_var, self.drive, omega[k:], z[k:], r[k:], e.gate,
+                             self.prior_var, self.drive, omega[k:], z[k:], r[k:], gate,
                              self.chuck, self.cfg.sensors.accel_bias, self.h, self.nsub,
                              out[k:], innov[k:], status[k:])
             if k == n:
@@ -204,6 +248,7 @@ class Estimator:
                 self.mean[2], self.mean[5] = self.drive
                 k += 1
             retried = k
+        self._remember(z, out[:, 6])
         reset |= self._consistency(innov, status)
         t_ns = np.zeros(n, dtype=np.int64)
         return StepResult(Outputs(t_ns, out), innov, status, reset)
