@@ -55,6 +55,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help='drive the twin from a recorded experiment instead of the rig')
     p.add_argument('--rate', type=positive_float, default=1.0,
                    help='replay speed factor (with --replay)')
+    p.add_argument('--match-timeout', type=float, default=5.0, metavar='S',
+                   help='with --replay: longest wait for the subscriptions on the replayed '
+                   'topics to match before the first message (default 5; 0: at once)')
+    p.add_argument('--delay', type=float, default=0.0, metavar='S',
+                   help='with --replay: sleep S seconds more before the first message')
     p.add_argument('--executor', choices=('events', 'single', 'multi'), default='events')
     p.add_argument('--domain-id', type=int, metavar='N',
                    help="ROS_DOMAIN_ID for this lab (default: the environment's)")
@@ -239,6 +244,8 @@ def _run_replay(args) -> dict:
         replay = lab.add(ReplayNode, [
             Parameter('file', value=str(args.replay)), Parameter('clock', value=True),
             Parameter('rate', value=float(args.rate)),
+            Parameter('match_timeout', value=float(args.match_timeout)),
+            Parameter('delay', value=float(args.delay)),
             Parameter('topics', Parameter.Type.STRING_ARRAY, list(MEASURED_TOPICS))])
         lab.spin(lambda: False, 1.5)
         t0 = time.monotonic()

@@ -8,7 +8,8 @@ deserialised) and publishes nothing.
 * log time = receive time: the node clock when the callback runs (``time.time_ns()``
   without ``use_sim_time``, else ``Clock.now()``); publish time = the publisher's source
   timestamp from the message info (the receive time if missing); sequence = the
-  publication sequence number mod 2**32.
+  publication sequence number mod 2**32. With ``use_sim_time``, messages that arrive
+  before the first /clock (node time 0) are not recorded, only counted (``before_clock``).
 * Each publisher's offered QoS is stored as rosbag2's ``offered_qos_profiles`` (history
   and depth read ``unknown``/0: DDS does not propagate them). The subscription is RELIABLE
   (TRANSIENT_LOCAL) only if every publisher is, KEEP_LAST ``queue_depth``. A topic is
@@ -116,6 +117,9 @@ class _RawCallback:
         if info is None:
             msg, info = msg
         t_ns = self.now_ns()
+        if not t_ns:               # sim time before the first /clock: no time to log at
+            self.node.before_clock += 1
+            return
         src = info.get('source_timestamp') or t_ns
         seq = (info.get('publication_sequence_number') or 0) & _U32_MASK
         try:
@@ -179,6 +183,7 @@ class RecorderNode(Node):
         self._offers: dict[str, str] = {}
         self._warned: set[str] = set()
         self._closed = False
+        self.before_clock = 0
 
         use_sim_time = self.get_parameter('use_sim_time').value
         if use_sim_time:
@@ -344,7 +349,9 @@ class RecorderNode(Node):
         self._mcap.finish()
         counts = self._mcap.message_counts
         text = ', '.join(f'{t}: {n}' for t, n in sorted(counts.items())) or 'no messages'
-        self._log(f'closed {self.output}: {sum(counts.values())} messages ({text})')
+        self._log(f'closed {self.output}: {sum(counts.values())} messages ({text})'
+                  + (f'; {self.before_clock} received before the first /clock not recorded'
+                     if self.before_clock else ''))
 
     def _log(self, text: str) -> None:
         # After SIGINT/SIGTERM the context is already shut down and the node logger's

@@ -76,6 +76,9 @@ REPLAY_PARAMETERS = {
 #: created (within match_timeout), and once the graph's subscriptions stayed matched SETTLE_S.
 DISCOVERY_S = 3.0
 SETTLE_S = 0.3
+#: with ``clock``, the recording's start goes out on /clock this long before its first
+#: message, so that nodes on sim time (the recorder) have a time when it arrives
+CLOCK_LEAD_S = 0.2
 
 
 class ReplayNode(Node):
@@ -165,6 +168,9 @@ class ReplayNode(Node):
         try:
             self.wait_for_matches()
             end = time.monotonic() + self.params.values['delay']
+            if self._clock_pub is not None:
+                self._publish_clock(self.replayer.window_start)
+                end = max(end, time.monotonic() + CLOCK_LEAD_S)
             while time.monotonic() < end and not self.replayer.stopped:
                 time.sleep(min(0.05, max(0.0, end - time.monotonic())))
             previous = sys.getswitchinterval()
