@@ -130,11 +130,11 @@ def test_intervals_cover_the_truth_over_noise_seeds(tmp_path):
     from drill_twin.recording.dataset import load_recording
     z = []
     cases = [({**DRY_TRUTH, 'mud.enabled': False}, (15.0, 45.0), 25.0,
-              {'mud.enabled': False, 'unbalance.radius': 0.01}),
+              {'mud.enabled': False, 'unbalance.radius': 0.01}, tuple(DRY_TRUTH)),
              ({'unbalance.radius': 0.02, 'mud.damping': 0.08, 'mud.velocity_ratio': 0.45},
-              (10.0, 100.0), 90.0, {'unbalance.radius': 0.02})]
-    for truth, ramp, duration, prior in cases:
-        keys = tuple(k for k in truth if k not in prior)
+              (10.0, 100.0), 90.0, {'unbalance.radius': 0.02},
+              ('mud.damping', 'mud.velocity_ratio'))]
+    for truth, ramp, duration, prior, keys in cases:
         for seed in (1, 2, 3):
             path = _record(tmp_path / f'{seed}{len(z)}.mcap', truth, duration, ramp, seed,
                            **{'sensors.rate': 500.0})

@@ -14,6 +14,7 @@ from typing import Any, Optional
 
 import numpy as np
 
+from drill_twin.analysis.estimation import estimation_summary
 from drill_twin.analysis.run import (AnalysisSettings, DriveSummary, ForceSummary,
                                      OrbitSummary, RunAnalysis, Series, SignalSummary,
                                      Spectrogram, WindowSummary)
@@ -315,7 +316,8 @@ def process(recording: Recording, settings: Optional[AnalysisSettings] = None, *
     return RunAnalysis(label or _default_label(rec, drive), rec, settings, window, drive,
                        signals, orbits, _forces(series), _processing(settings, series), notes,
                        series, spectra, whirl, drive_arr,
-                       _spectrogram(series) if varies else None, f_sync, span)
+                       _spectrogram(series) if varies else None, f_sync, span,
+                       estimation_summary(rec, series, span))
 
 
 def analyze(recording: Recording, settings: Optional[AnalysisSettings] = None

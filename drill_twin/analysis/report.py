@@ -11,6 +11,7 @@ from typing import Any, Optional, Sequence
 
 import numpy as np
 
+from drill_twin.analysis.estimation import estimation_figures, estimation_markdown
 from drill_twin.analysis.figures import make_figures
 from drill_twin.analysis.run import RunAnalysis
 from drill_twin.errors import AnalysisError
@@ -141,6 +142,7 @@ _FIGURE_TITLES = {
     'forces': 'Mud and contact forces (paper Fig. 6)',
     'psd': 'Power spectral density, 1x and harmonics marked (paper Figs. 7-8)',
     'spectrogram': 'Spectrogram (drive speed varies)',
+    'estimation': 'Estimator: parameters over time, estimated over measured orbit',
 }
 
 
@@ -152,6 +154,9 @@ def _ordinal(n: int) -> str:
 def _markdown(doc: dict[str, Any]) -> str:
     runs = doc['runs']
     lines = ['# drill_twin analysis: ' + ' vs '.join(r['label'] for r in runs), '']
+    lines += [f'**{line}**' if 'LOST' in line else line
+              for line in filter(None, map(loss_line, runs))]
+    lines += [''] if lines[-1] else []
     st = runs[0]['settings']
     filt, welch = st['filter'], st['psd']
     segment = (f'{welch["nperseg"]} samples at {_fmt(welch["fs_hz"])} Hz'
@@ -210,6 +215,9 @@ def _markdown(doc: dict[str, Any]) -> str:
         cells = row['values'] + ([row['ratio']] if multi else [])
         lines.append(f'| {row["quantity"]} | {row["unit"]} | '
                      + ' | '.join(_fmt(v) for v in cells) + ' |')
+    estimation = [line for r in runs for line in estimation_markdown(r)]
+    if estimation:
+        lines += ['', '## Estimated vs measured', ''] + estimation[:-1]
     lines += ['', '## Figures', '']
     for key, fname in doc.get('figures', {}).items():
         lines += [f'### {_FIGURE_TITLES.get(key, key)}', '', f'![{key}]({fname})', '']
@@ -254,7 +262,7 @@ def write_report(out_dir: os.PathLike | str, runs: Sequence[RunAnalysis], *,
     except OSError as exc:
         raise AnalysisError(f'cannot create output directory {str(out)!r}: '
                             f'{exc.strerror or exc}') from None
-    figs = make_figures(out, runs) if figures else {}
+    figs = {**make_figures(out, runs), **estimation_figures(out, runs)} if figures else {}
     doc = build_summary(runs, figs)
     files = [str(out / f) for f in figs.values()]
     (out / 'summary.json').write_text(json.dumps(doc, indent=2) + '\n')
@@ -263,10 +271,26 @@ def write_report(out_dir: os.PathLike | str, runs: Sequence[RunAnalysis], *,
     return {**doc, 'files': files}
 
 
+def loss_line(run: dict[str, Any]) -> str:
+    """'<label>: LOST n of m messages (topic: n, ...)' or '... 0 lost ...'; '' without a
+    loss record (a recording from another recorder)."""
+    loss = run.get('loss')
+    if not loss:
+        return ''
+    lost = {t: v['lost'] for t, v in sorted(loss.items()) if v['lost']}
+    total = sum(v['received'] + v['lost'] for v in loss.values())
+    if not lost:
+        return f'{run["label"]}: 0 messages lost (recorder sequence accounting, {total} published)'
+    return (f'{run["label"]}: LOST {sum(lost.values())} of {total} messages published while '
+            'recording (' + ', '.join(f'{t}: {n}' for t, n in lost.items()) + ')')
+
+
 def format_text_summary(doc: dict[str, Any]) -> str:
     """A few lines of key numbers per run, for the terminal."""
     lines = []
     for r in doc['runs']:
+        if loss_line(r):
+            lines.append(loss_line(r))
         d, o, fo = r['drive'], r.get('orbit', {}), r.get('forces', {})
         disp = r['signals'].get('disp_x', {})
         lines.append(f'{r["label"]}: analysed {r["window"]["analysis_start_s"]:.1f}-'

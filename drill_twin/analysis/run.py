@@ -14,6 +14,7 @@ from drill_twin.config import check_value, Config, param_field
 from drill_twin.contract.units import RAD_S_TO_RPM
 from drill_twin.errors import AnalysisError, ConfigError
 from drill_twin.recording.dataset import Recording
+from drill_twin.recording.summary import recorded_loss
 from drill_twin.signals.metrics import SignalStats, SpectrumMetrics, WhirlMetrics
 from drill_twin.signals.orbit import OrbitMetrics
 from drill_twin.signals.validate import MAX_ORDER
@@ -259,17 +260,21 @@ class RunAnalysis:
     spectrogram: Optional[Spectrogram] = None
     f_sync: Optional[float] = None
     span_s: tuple[float, float] = (0.0, 0.0)
+    #: the estimator's record (analysis.estimation.Estimation); None without /twin/innovation
+    estimation: Optional[Any] = None
 
     @property
     def summary(self) -> dict[str, Any]:
         """The run's entry of ``summary.json`` (before NaN -> null)."""
         return {'label': self.label,
                 'recording': self.recording.describe(),
+                'loss': recorded_loss(self.recording.path),
                 'window': asdict(self.window),
                 'settings': self.processing,
                 'drive': self.drive.to_json(),
                 'signals': {k: s.to_json() for k, s in self.signals.items()},
                 **{k: o.to_json() for k, o in self.orbits.items()},
                 'forces': {k: asdict(f) for k, f in self.forces.items()},
+                **({'estimation': self.estimation.to_json()} if self.estimation else {}),
                 'notes': list(self.notes),
                 'warnings': list(self.recording.warnings)}
