@@ -122,10 +122,14 @@ def analyze_to_report(paths: list, out, settings, start: float | None = None,
     """
     from drill_twin.analysis.offline import process
     from drill_twin.analysis.report import format_text_summary, write_report
-    from drill_twin.cli.progress import warnings_as_lines
+    from drill_twin.cli.progress import ProgressBar, warnings_as_lines
     from drill_twin.recording.dataset import load_recording
+    runs = []
     with warnings_as_lines('drill-twin analyze'):
-        runs = [process(load_recording(path, start, end), settings) for path in paths]
+        for path in paths:
+            with ProgressBar(100, f'load {Path(path).name}', '%') as bar:
+                rec = load_recording(path, start, end, progress=lambda f: bar.update_to(100 * f))
+            runs.append(process(rec, settings))
     doc = write_report(out, runs)
     print(format_text_summary(doc))
     return doc

@@ -12,7 +12,7 @@ from collections import deque
 from concurrent.futures import ThreadPoolExecutor
 import os
 import struct
-from typing import Any, Iterator, Optional
+from typing import Any, Callable, Iterator, Optional
 import zlib
 
 import lz4.frame
@@ -257,13 +257,15 @@ class ColumnCollector(RawCollector):
 
 
 def read_columnar(files: list[str], wanted: list[str], start_ns: Optional[int],
-                  end_ns: Optional[int]) -> dict[str, Any]:
+                  end_ns: Optional[int], progress: Optional[Callable[[float], None]] = None
+                  ) -> dict[str, Any]:
     """Read the wanted topics into collectors (topic -> collector), columnar where it can.
 
     Indexed files are read chunk by chunk into columns; a topic whose messages do not all
     fit its first message's layout is decoded, and files without a usable chunk index go
     through the linear reader (:func:`~drill_twin.recording.extract.read_raw`).
-    RecordingError: unreadable file, damage inside an indexed file.
+    ``progress`` is called with the fraction of the chunks read. RecordingError:
+    unreadable file, damage inside an indexed file.
     """
     sources = []
     try:
@@ -273,8 +275,10 @@ def read_columnar(files: list[str], wanted: list[str], start_ns: Optional[int],
             if src.summary is None or not src.summary.chunk_indexes:
                 return read_raw(files, wanted, start_ns, end_ns)
         found: dict[str, ColumnCollector] = {}
-        for src in sources:
-            _read_file(src, set(wanted), start_ns, end_ns, found)
+        for k, src in enumerate(sources):
+            step = None if progress is None else \
+                (lambda f, k=k: progress((k + f) / len(sources)))
+            _read_file(src, set(wanted), start_ns, end_ns, found, step)
     finally:
         for src in sources:
             src.close()
@@ -284,13 +288,17 @@ def read_columnar(files: list[str], wanted: list[str], start_ns: Optional[int],
 
 
 def _read_file(src: Source, topics: set[str], start_ns: Optional[int],
-               end_ns: Optional[int], collectors: dict[str, ColumnCollector]) -> None:
+               end_ns: Optional[int], collectors: dict[str, ColumnCollector],
+               progress: Optional[Callable[[float], None]]) -> None:
     summ = src.summary
     ids = {cid for cid, ch in summ.channels.items() if ch.topic in topics
            and ch.message_encoding == 'cdr' and summ.schemas.get(ch.schema_id) is not None}
     known = np.zeros(1 << 16, dtype=bool)
     known[list(summ.channels)] = True
-    for index, chunk in iter_chunks(src, chunk_plan(src, ids, start_ns, end_ns)):
+    plan = chunk_plan(src, ids, start_ns, end_ns)
+    for done, (index, chunk) in enumerate(iter_chunks(src, plan), 1):
+        if progress is not None:
+            progress(done / len(plan))
         if not known[chunk.channel].all():
             raise RecordingError(f'{src.path}: damaged data in an indexed recording (a '
                                  'message of an unknown channel); recover() copies out what '

@@ -11,7 +11,7 @@ from collections.abc import Iterable
 from dataclasses import dataclass, field
 import math
 import os
-from typing import Any, Optional
+from typing import Any, Callable, Optional
 import warnings
 
 import numpy as np
@@ -271,7 +271,8 @@ def _warn_list(sink: list[str], message: str) -> None:
 
 def load_recording(path: PathLike, start_s: Optional[float] = None,
                    end_s: Optional[float] = None, *,
-                   topics: Optional[Iterable[str]] = None, fast: bool = True) -> Recording:
+                   topics: Optional[Iterable[str]] = None, fast: bool = True,
+                   progress: Optional[Callable[[float], None]] = None) -> Recording:
     """Load a contract recording (or a window of it) into arrays.
 
     Parameters
@@ -287,6 +288,8 @@ def load_recording(path: PathLike, start_s: Optional[float] = None,
     fast : bool, optional
         Slice messages straight from their CDR bytes where the layout allows (else they
         are decoded); False decodes every message with ``mcap_ros2`` (for cross-checks).
+    progress : callable, optional
+        Called with the fraction of the indexed chunks read so far (fast path).
 
     Returns
     -------
@@ -337,7 +340,8 @@ def load_recording(path: PathLike, start_s: Optional[float] = None,
         start_ns = None if start_s is None else t_first + seconds_to_ns(w0)
         # end is exclusive in iter_messages: keep the last message of the recording
         end_ns = None if end_s is None or end_s > duration_s else t_first + seconds_to_ns(w1)
-        collectors = (read_columnar if fast else read_decoded)(files, wanted, start_ns, end_ns)
+        collectors = (read_columnar(files, wanted, start_ns, end_ns, progress) if fast else
+                      read_decoded(files, wanted, start_ns, end_ns))
     for w in caught:
         text = str(w.message)
         if text not in log:
