@@ -200,6 +200,9 @@ def test_unit_disagreeing_with_the_units_row_is_refused(tmp_path, capsys):
     src = _write(tmp_path, 'd.csv', 't,ax\ns,g\n0,1\n0.1,2\n')
     assert _import(src, _write(tmp_path, 'm.yaml', MAP % 'm/s^2'), tmp_path / 'o.mcap') == 2
     assert "unit 'm/s^2' disagrees with the file's unit 'g'" in capsys.readouterr().err
+    mapping = _write(tmp_path, 'x.yaml', MAP % 'g' + 'extra: {t2: {column: t, unit: furlong}}\n')
+    assert _import(src, mapping, tmp_path / 'o.mcap') == 2
+    assert "extra.t2: unit 'furlong' is unknown" in capsys.readouterr().err
 
 
 def test_stray_stamps_before_the_clock_do_not_stretch_the_window(tmp_path):

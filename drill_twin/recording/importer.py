@@ -356,9 +356,14 @@ def _to_si(where: str, values: np.ndarray, factor: float) -> np.ndarray:
 
 def _any_unit(where: str, spec: Mapping[str, Any], file_unit: Optional[str]) -> float:
     """Factor to SI of an extra channel: a unit of INPUT_UNITS, or none (values as they are)."""
-    kinds = [k for k, t in UNITS.items() if spec.get('unit', file_unit) in t]
-    if kinds or 'unit' in spec:
-        return _factor(where, spec, kinds[0] if kinds else 'time', file_unit)
+    unit = spec.get('unit', file_unit)
+    kinds = [k for k, t in UNITS.items() if unit in t]
+    if kinds:
+        return _factor(where, spec, kinds[0], file_unit)
+    if 'unit' in spec:
+        raise ImportFailed(f'{where}: unit {unit!r} is unknown (allowed: '
+                           f'{", ".join(u for t in UNITS.values() for u in t)}; leave it out '
+                           'to carry the values as they are)')
     return 1.0
 
 
