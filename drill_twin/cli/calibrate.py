@@ -40,7 +40,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help='fit window, s from the recording start (default: up to one second '
                    'before the first stator contact)')
     p.add_argument('--max-iterations', type=int, default=40, metavar='N',
-                   help='largest number of Gauss-Newton iterations (default 40)')
+                   help='most residual evaluations of each least-squares stage (default 40)')
     p.add_argument('--out', required=True, metavar='PARAMS.yaml', help='parameter file')
     p.add_argument('--overwrite', action='store_true', help='replace an existing file')
     p.add_argument('--no-progress', action='store_true', help='no progress bar')
@@ -75,7 +75,8 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     window = _window(args.window)
     with warnings_as_lines('drill-twin calibrate'):
         rec = load_recording(args.file, topics=INSTRUMENT_TOPICS)
-    bar = ProgressBar(args.max_iterations, 'calibrate', 'it', disable=args.no_progress)
+    # one step per Jacobian (a simulation per fitted key); the stages' count is not known
+    bar = ProgressBar(None, 'calibrate', 'Jacobian', disable=args.no_progress)
     with bar:
         result = calibrate(rec, cfg, tuple(args.fit), window=window,
                            max_nfev=args.max_iterations, progress=bar.update_to)

@@ -360,9 +360,9 @@ def calibrate(rec: Recording, cfg: Config, keys: tuple[str, ...], *,
         Fit window in s from the recording start; default: the start to one second before
         the first stator contact (:func:`contact_free_end`), or the whole recording.
     max_nfev : int
-        Largest number of Gauss-Newton iterations (one Jacobian each).
+        Most residual evaluations of each least-squares stage (nuisance, then all).
     progress : callable, optional
-        Called with the iterations done.
+        Called with the number of Jacobians computed so far.
 
     Returns
     -------
