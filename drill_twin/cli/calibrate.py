@@ -76,7 +76,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     with warnings_as_lines('drill-twin calibrate'):
         rec = load_recording(args.file, topics=INSTRUMENT_TOPICS)
     # one step per Jacobian (a simulation per fitted key); the stages' count is not known
-    bar = ProgressBar(None, 'calibrate', 'Jacobian', disable=args.no_progress)
+    bar = ProgressBar(None, 'calibrate', ' Jacobians', disable=args.no_progress)
     with bar:
         result = calibrate(rec, cfg, tuple(args.fit), window=window,
                            max_nfev=args.max_iterations, progress=bar.update_to)
