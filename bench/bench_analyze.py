@@ -2,7 +2,7 @@
 
 Simulates the recording first (skipped with ``--recording``), then times load, analysis,
 figures and report (medians of ``--repeats``), the whole ``drill-twin analyze`` command
-in a fresh process with its peak memory (``ru_maxrss``), and with ``--decoder`` the
+in a fresh process with its peak memory (``VmHWM``), and with ``--decoder`` the
 decoder load path once. ``--campaign N`` analyses N one-minute recordings (``--distinct``
 of them simulated, the rest copies) serially and on a local Dask cluster of ``--workers``.
 Run: ``python bench/bench_analyze.py [--duration 600] [--rpm 100] [--repeats 3]
@@ -31,12 +31,15 @@ from drill_twin.recording.summary import summary
 from drill_twin.studies.campaign import run_campaign
 
 _COMMAND = """
-import json, resource, sys, time
+import json, sys, time
 t0 = time.perf_counter()
+with open('/proc/self/clear_refs', 'w') as f:
+    f.write('5')                 # restart the peak RSS: it is inherited from the parent
 from drill_twin.cli.main import main
 main(['analyze', sys.argv[1], '--out', sys.argv[2]])
-print(json.dumps({'wall_s': time.perf_counter() - t0,
-                  'peak_kb': resource.getrusage(resource.RUSAGE_SELF).ru_maxrss}))
+with open('/proc/self/status') as f:
+    peak = int(next(line for line in f if line.startswith('VmHWM')).split()[1])
+print(json.dumps({'wall_s': time.perf_counter() - t0, 'peak_kb': peak}))
 """
 
 

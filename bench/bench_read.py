@@ -4,8 +4,8 @@ Side by side on one file (simulated first unless ``--recording``): the columnar 
 the contract topics, ``load_recording`` (columns, time base, sampling flags), the mcap
 library's Python reader iterating the messages without decoding, and rosbags decoding the
 contract topics (one run each for the slow readers); then the peak memory of
-``load_recording`` in a fresh process (``ru_maxrss`` over the import baseline, and the
-tracemalloc peak) against the bytes of the decoded arrays.
+``load_recording`` in a fresh process (peak RSS, ``VmHWM``, over the import baseline, and
+the tracemalloc peak) against the bytes of the decoded arrays.
 Run: ``python bench/bench_read.py [--duration 60] [--repeats 5] [--recording FILE.mcap]``.
 Figures: ``bench/README.md``.
 """
@@ -27,10 +27,19 @@ from drill_twin.recording.dataset import load_recording
 from drill_twin.recording.summary import summary
 
 _PEAK = """
-import json, resource, sys, warnings
+import json, sys, warnings
 warnings.simplefilter('ignore')
 from drill_twin.recording.dataset import load_recording
-base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+
+
+def hwm_kb():
+    with open('/proc/self/status') as f:
+        return int(next(line for line in f if line.startswith('VmHWM')).split()[1])
+
+
+with open('/proc/self/clear_refs', 'w') as f:
+    f.write('5')                 # restart the peak: it is inherited from the parent
+base = hwm_kb()
 if sys.argv[2] == 'trace':
     import tracemalloc
     tracemalloc.start()
@@ -38,8 +47,7 @@ rec = load_recording(sys.argv[1])
 traced = tracemalloc.get_traced_memory()[1] if sys.argv[2] == 'trace' else 0
 nbytes = sum(s.t_ns.nbytes + sum(c.nbytes for c in s.columns.values())
              for s in rec.streams.values())
-peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-print(json.dumps({'base_kb': base, 'peak_kb': peak, 'arrays': nbytes, 'traced': traced}))
+print(json.dumps({'base_kb': base, 'peak_kb': hwm_kb(), 'arrays': nbytes, 'traced': traced}))
 """
 
 
