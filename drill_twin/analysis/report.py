@@ -154,6 +154,9 @@ def _ordinal(n: int) -> str:
 def _markdown(doc: dict[str, Any]) -> str:
     runs = doc['runs']
     lines = ['# drill_twin analysis: ' + ' vs '.join(r['label'] for r in runs), '']
+    lines += [f'**{line}**' if 'LOST' in line else line
+              for line in filter(None, map(loss_line, runs))]
+    lines += [''] if lines[-1] else []
     st = runs[0]['settings']
     filt, welch = st['filter'], st['psd']
     segment = (f'{welch["nperseg"]} samples at {_fmt(welch["fs_hz"])} Hz'
@@ -268,10 +271,26 @@ def write_report(out_dir: os.PathLike | str, runs: Sequence[RunAnalysis], *,
     return {**doc, 'files': files}
 
 
+def loss_line(run: dict[str, Any]) -> str:
+    """'<label>: LOST n of m messages (topic: n, ...)' or '... 0 lost ...'; '' without a
+    loss record (a recording from another recorder)."""
+    loss = run.get('loss')
+    if not loss:
+        return ''
+    lost = {t: v['lost'] for t, v in sorted(loss.items()) if v['lost']}
+    total = sum(v['received'] + v['lost'] for v in loss.values())
+    if not lost:
+        return f'{run["label"]}: 0 messages lost (recorder sequence accounting, {total} published)'
+    return (f'{run["label"]}: LOST {sum(lost.values())} of {total} messages published while '
+            'recording (' + ', '.join(f'{t}: {n}' for t, n in lost.items()) + ')')
+
+
 def format_text_summary(doc: dict[str, Any]) -> str:
     """A few lines of key numbers per run, for the terminal."""
     lines = []
     for r in doc['runs']:
+        if loss_line(r):
+            lines.append(loss_line(r))
         d, o, fo = r['drive'], r.get('orbit', {}), r.get('forces', {})
         disp = r['signals'].get('disp_x', {})
         lines.append(f'{r["label"]}: analysed {r["window"]["analysis_start_s"]:.1f}-'

@@ -14,6 +14,7 @@ from drill_twin.config import check_value, Config, param_field
 from drill_twin.contract.units import RAD_S_TO_RPM
 from drill_twin.errors import AnalysisError, ConfigError
 from drill_twin.recording.dataset import Recording
+from drill_twin.recording.summary import recorded_loss
 from drill_twin.signals.metrics import SignalStats, SpectrumMetrics, WhirlMetrics
 from drill_twin.signals.orbit import OrbitMetrics
 from drill_twin.signals.validate import MAX_ORDER
@@ -267,6 +268,7 @@ class RunAnalysis:
         """The run's entry of ``summary.json`` (before NaN -> null)."""
         return {'label': self.label,
                 'recording': self.recording.describe(),
+                'loss': recorded_loss(self.recording.path),
                 'window': asdict(self.window),
                 'settings': self.processing,
                 'drive': self.drive.to_json(),

@@ -89,6 +89,8 @@ def cmd_lab(args: argparse.Namespace) -> int:
     if args.record and os.path.exists(args.record) and not args.overwrite:
         raise ConfigError(f'refusing to overwrite existing recording {args.record!r} '
                           f'(--overwrite replaces it)')
+    if args.record:
+        _check_free_space(args)
     if args.replay:
         result = _run_replay(args)
     else:
@@ -99,6 +101,8 @@ def cmd_lab(args: argparse.Namespace) -> int:
         check_profile(cfg, profile)
         result = _run_live(args, profile)
     _print_result(result)
+    if result.get('record_error'):
+        return 1
     if args.record and not args.no_report:
         from drill_twin.analysis.run import AnalysisSettings
         from drill_twin.cli.analyze import analyze_to_report
@@ -108,6 +112,34 @@ def cmd_lab(args: argparse.Namespace) -> int:
     return 0
 
 
+def _check_free_space(args: argparse.Namespace) -> None:
+    """Warn when the recording's directory has less free space than the run will write.
+
+    Estimate from measured lab recordings: about 0.25 MB per second of run plus 0.35 MB per
+    second and kHz of DAQ rate (``sensors.rate`` from ``--set``/``--rig-set``, else 1 kHz);
+    with ``--replay`` twice the size of the replayed recording.
+    """
+    import shutil
+
+    from drill_twin.config import parse_set
+    folder = os.path.dirname(os.path.abspath(args.record))
+    try:
+        free = shutil.disk_usage(folder).free
+    except OSError:
+        return  # the recorder names the unusable path itself
+    if args.replay:
+        need = 2 * sum(os.path.getsize(os.path.join(d, f)) for d, _, files
+                       in os.walk(args.replay) for f in files) if os.path.isdir(
+            args.replay) else 2 * os.path.getsize(args.replay)
+    else:
+        rate = float(parse_set(args.set + args.rig_set).get('sensors.rate', 1000.0))
+        need = args.duration * (0.25e6 + 0.35e6 * rate / 1000.0)
+    if free < need:
+        print(f'drill-twin lab: warning: {free / 1e6:.0f} MB free in {folder}, the recording '
+              f'needs about {need / 1e6:.0f} MB; it stops cleanly when the disk is full',
+              file=sys.stderr)
+
+
 class _Lab:
     """The nodes of one lab run in one executor of a private context, shut down together."""
 
@@ -115,6 +147,7 @@ class _Lab:
         import rclpy
         from rclpy.signals import SignalHandlerOptions
 
+        from drill_twin.nodes.access import refuse_second_drive
         from drill_twin.nodes.runtime import make_executor
         from drill_twin.resources import config_file
         if args.config is None:
@@ -128,6 +161,11 @@ class _Lab:
         rclpy.init(args=['drill-twin-lab'] + ros_args, context=self.context,
                    signal_handler_options=SignalHandlerOptions.NO)
         self.nodes: list = []
+        try:  # labs do not meet by accident: another drive on this domain is an error
+            refuse_second_drive(self.context)
+        except BaseException:
+            rclpy.try_shutdown(context=self.context)
+            raise
         self.executor = make_executor(args.executor, context=self.context)
 
     def __enter__(self) -> '_Lab':
@@ -211,13 +249,12 @@ def _run_live(args, profile) -> dict:
         lab.spin(lambda: False, 1.5 if recorder else 0.5)
         operator = lab.add(OperatorNode, profile=profile, duration=args.duration)
         t0 = time.monotonic()
-        finished = lab.spin(lambda: operator.done, args.duration + 30.0)
-        lab.spin(lambda: False, 0.3)       # last messages in flight
-        return {'mode': 'live', 'finished': finished, 'wall_s': time.monotonic() - t0,
+        finished = lab.spin(lambda: operator.done or _failed(recorder), args.duration + 30.0)
+        lab.spin(lambda: _failed(recorder), 0.3)       # last messages in flight
+        return {'mode': 'live', 'finished': finished and not _failed(recorder),
+                'wall_s': time.monotonic() - t0,
                 'commands': operator.commands_sent, 'drive_rejected': drive.rejected,
-                **monitor.summary(),
-                'recorded': dict(recorder.message_counts) if recorder else None,
-                'record': args.record}
+                **monitor.summary(), **_recorded(recorder), 'record': args.record}
 
 
 def _run_replay(args) -> dict:
@@ -250,17 +287,30 @@ def _run_replay(args) -> dict:
         lab.spin(lambda: False, 1.5)
         t0 = time.monotonic()
         replay.start()
-        finished = lab.spin(replay.finished.is_set,
+        finished = lab.spin(lambda: replay.finished.is_set() or _failed(recorder),
                             (replay.replayer.end_ns - replay.replayer.start_ns) * 1e-9
                             / args.rate + 60.0)
-        lab.spin(lambda: False, 0.5)
+        lab.spin(lambda: _failed(recorder), 0.5)
         if replay.error:
             raise replay.error
-        return {'mode': 'replay', 'finished': finished, 'wall_s': time.monotonic() - t0,
+        return {'mode': 'replay', 'finished': finished and not _failed(recorder),
+                'wall_s': time.monotonic() - t0,
                 'replayed': dict(replay.replayer.stats.published),
                 'lateness': replay.replayer.stats.lateness_summary(), **monitor.summary(),
-                'recorded': dict(recorder.message_counts) if recorder else None,
-                'record': args.record}
+                **_recorded(recorder), 'record': args.record}
+
+
+def _failed(recorder) -> bool:
+    return recorder is not None and recorder.error is not None
+
+
+def _recorded(recorder) -> dict:
+    """What the recorder wrote and missed per topic (its loss accounting), and why it
+    stopped if it did (the error line it logged)."""
+    if recorder is None:
+        return {'recorded': None}
+    return {'recorded': dict(recorder.message_counts), 'lost': recorder.lost_counts,
+            'record_error': recorder.error}
 
 
 def _print_result(r: dict) -> None:
@@ -275,7 +325,14 @@ def _print_result(r: dict) -> None:
         print(f'  replayed: {sum(r["replayed"].values())} messages; lateness '
               f'median {r["lateness"]["median_ms"]:.3f} ms, p99 {r["lateness"]["p99_ms"]:.2f} ms')
     if r.get('recorded') is not None:
-        print(f'  recorded to {r["record"]}:')
+        lost = r.get('lost') or {}
+        total = sum(lost.values())
+        state = (f'LOST {total} messages (gaps in the publication sequence numbers)'
+                 if total else '0 lost')
+        if r.get('record_error'):
+            state += ' -- STOPPED early (see the recorder error above)'
+        print(f'  recorded to {r["record"]}: {state}')
+        print(f'    {"topic":<26} {"recorded":>8} {"lost":>8}')
         for topic, n in sorted(r['recorded'].items()):
-            print(f'    {topic:<26} {n:>8}')
+            print(f'    {topic:<26} {n:>8} {lost.get(topic, 0):>8}')
     sys.stdout.flush()

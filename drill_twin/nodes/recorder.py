@@ -16,6 +16,12 @@ deserialised) and publishes nothing.
   joined once it has a publisher; a later publisher it cannot match is warned about once.
 * Non-embedded types (``/rosout``, ``/parameter_events``...) take their full definition
   from the installed ``share/<pkg>/msg/*.msg`` files (ament index, then the wheel prefix).
+* Loss: per topic, gaps in the publication sequence numbers are counted (per publisher;
+  rclpy's message info carries no publisher GID, so interleaved publishers are told apart
+  by their sequence runs) and written as the ``drill_twin.loss`` metadata record at every
+  flush that saw new loss and at close (docs/design.md, "Loss accounting").
+* A write that fails (a full disk) stops the recording with one error line; the file
+  keeps everything up to its last complete chunk (:attr:`RecorderNode.error`).
 """
 from __future__ import annotations
 
@@ -38,7 +44,7 @@ from rclpy.topic_or_service_is_hidden import topic_or_service_is_hidden
 from drill_twin.config import param_metadata
 from drill_twin.contract import msgdefs
 from drill_twin.errors import ConfigError, RecordingError
-from drill_twin.recording.writer import McapRecorder
+from drill_twin.recording.writer import LOSS_METADATA, McapRecorder
 from drill_twin.nodes.messages import message_class
 from drill_twin.nodes.parameters import NodeParameters
 from drill_twin.nodes.qos import offered_qos_yaml, subscription_qos
@@ -112,6 +118,29 @@ class _RawCallback:
         self.node = node
         self.write = node._mcap.write_raw
         self.now_ns = node._now_ns
+        self.last = -2           # last sequence number of the current publisher run
+        self.runs: list[int] = []  # last sequence number of each publisher run
+        self.run = -1
+        self.lost = 0
+
+    def gap(self, seq: int) -> None:
+        """Attach ``seq`` to the publisher run it continues (the highest last below it)."""
+        runs = self.runs
+        if self.run >= 0:
+            runs[self.run] = self.last
+        best = -1
+        for i, last in enumerate(runs):
+            if last < seq and (best < 0 or last > runs[best]):
+                best = i
+        if best >= 0:
+            self.lost += seq - runs[best] - 1
+        else:                    # a new publisher (or one restarted)
+            if len(runs) >= 64:
+                runs.pop(runs.index(min(runs)))
+            runs.append(seq)
+            best = len(runs) - 1
+        runs[best] = self.last = seq
+        self.run = best
 
     def __call__(self, msg: Any, info: Any = None) -> None:
         if info is None:
@@ -121,9 +150,13 @@ class _RawCallback:
             self.node.before_clock += 1
             return
         src = info.get('source_timestamp') or t_ns
-        seq = (info.get('publication_sequence_number') or 0) & _U32_MASK
+        seq = info.get('publication_sequence_number') or 0
+        if seq == self.last + 1:
+            self.last = seq
+        elif seq:
+            self.gap(seq)
         try:
-            self.write(self.topic, msg, t_ns, src, seq)
+            self.write(self.topic, msg, t_ns, src, seq & _U32_MASK)
         except RecordingError as exc:
             self.node._write_failed(self.topic, exc)
 
@@ -184,6 +217,9 @@ class RecorderNode(Node):
         self._warned: set[str] = set()
         self._closed = False
         self.before_clock = 0
+        self._loss_written: dict[str, int] = {}
+        #: why recording stopped early (a full disk), None while it records
+        self.error: Optional[str] = None
 
         use_sim_time = self.get_parameter('use_sim_time').value
         if use_sim_time:
@@ -305,15 +341,48 @@ class RecorderNode(Node):
                             'recorded (restart the recorder to include it)')
 
     def _write_failed(self, topic: str, exc: Exception) -> None:
-        if not self._closed:
+        if self._mcap.error:
+            self._stopped()
+        elif not self._closed:
             self._warn_once(f'{topic}#write', f'{topic}: message not written: {exc}')
+
+    def _stopped(self) -> None:
+        """The writer gave up (full disk): one error line, no more writing."""
+        if self.error is None:
+            self.error = self._mcap.error
+            for timer in (self._discovery_timer, self._flush_timer):
+                timer.cancel()
+            self._log(self.error, error=True)
+
+    @property
+    def lost_counts(self) -> dict[str, int]:
+        """Messages missed so far per recorded topic (gaps in the publishers' sequences)."""
+        with self._lock:
+            subs = list(self._subs.items())
+        return {topic: sub.callback.lost for topic, sub in subs}
+
+    def _loss_record(self) -> dict[str, str]:
+        received = self._mcap.message_counts
+        with self._lock:
+            subs = list(self._subs.items())
+        return {topic: json.dumps({'received': received.get(topic, 0),
+                                   'lost': sub.callback.lost,
+                                   'publishers': len(sub.callback.runs)})
+                for topic, sub in sorted(subs)}
 
     def _flush_tick(self) -> None:
         total = sum(self._mcap.message_counts.values())
         if total != self._flushed_total and not self._mcap.finished:
+            lost = self.lost_counts
             try:
-                self._mcap.flush()
+                if lost != self._loss_written and any(lost.values()):
+                    self._mcap.add_metadata(LOSS_METADATA, self._loss_record())
+                    self._loss_written = lost
+                else:
+                    self._mcap.flush()
             except RecordingError:
+                if self._mcap.error:
+                    self._stopped()
                 return
             self._flushed_total = total
 
@@ -339,6 +408,7 @@ class RecorderNode(Node):
         self._closed = True
         for timer in (self._discovery_timer, self._flush_timer):
             timer.cancel()
+        loss = self._loss_record()
         with self._lock:
             subs, self._subs = list(self._subs.values()), {}
         for sub in subs:
@@ -346,20 +416,31 @@ class RecorderNode(Node):
                 self.destroy_subscription(sub)
             except Exception:  # context already shut down
                 pass
-        self._mcap.finish()
+        if self.error is None:
+            try:
+                if loss:
+                    self._mcap.add_metadata(LOSS_METADATA, loss)
+                self._mcap.finish()
+            except RecordingError:
+                self._stopped()
+                return
+        else:
+            return
+        lost = {t: json.loads(v)['lost'] for t, v in loss.items()}
+        self._log(f'{sum(lost.values())} messages lost (publication sequence gaps): '
+                  + (', '.join(f'{t}: {n}' for t, n in sorted(lost.items()) if n) or 'none'))
         counts = self._mcap.message_counts
         text = ', '.join(f'{t}: {n}' for t, n in sorted(counts.items())) or 'no messages'
         self._log(f'closed {self.output}: {sum(counts.values())} messages ({text})'
                   + (f'; {self.before_clock} received before the first /clock not recorded'
                      if self.before_clock else ''))
 
-    def _log(self, text: str) -> None:
+    def _log(self, text: str, error: bool = False) -> None:
         # After SIGINT/SIGTERM the context is already shut down and the node logger's
         # /rosout publisher would complain; a plain logger only prints.
-        if self.context.ok():
-            self.get_logger().info(text)
-        else:
-            rclpy.logging.get_logger(self.get_name()).info(text)
+        logger = (self.get_logger() if self.context.ok()
+                  else rclpy.logging.get_logger(self.get_name()))
+        (logger.error if error else logger.info)(text)
 
     def destroy_node(self) -> None:
         """Finish the recording, then destroy the node."""
@@ -368,13 +449,21 @@ class RecorderNode(Node):
 
 
 def main(args: Optional[list] = None) -> int:
-    """``recorder`` executable: record until SIGINT/SIGTERM, finish the file, return 0.
+    """``recorder`` executable: record until SIGINT/SIGTERM, finish the file, return 0
+    (1 if a write failed, e.g. a full disk: the file then ends at its last complete chunk).
 
     Runs through :func:`~drill_twin.nodes.runtime.run_nodes` (``--executor``, default
     ``events``: the cheapest, ``bench/README.md``); a bad parameter or an output that
     cannot be created prints one line and returns 2.
     """
-    return run_nodes([RecorderNode], args, prog='recorder')
+    made: list[RecorderNode] = []
+
+    def make() -> RecorderNode:
+        made.append(RecorderNode())
+        return made[0]
+
+    rc = run_nodes([make], args, prog='recorder', until=lambda: bool(made and made[0].error))
+    return 1 if made and made[0].error else rc
 
 
 if __name__ == '__main__':

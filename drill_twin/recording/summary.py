@@ -1,14 +1,16 @@
 """What a recording holds, without decoding it: topics, counts, times, rates, chunks."""
 from __future__ import annotations
 
+import json
 from typing import Optional
 
 from mcap.data_stream import ReadDataStream
-from mcap.records import Channel, MessageIndex, Schema
+from mcap.records import Channel, MessageIndex, Metadata, Schema
 
 from drill_twin.errors import RecordingError
 from drill_twin.recording.format import PathLike
-from drill_twin.recording.reader import scan, Source
+from drill_twin.recording.reader import resolve_recording, scan, Source
+from drill_twin.recording.writer import LOSS_METADATA
 
 
 def _rate(count: int, first: Optional[int], last: Optional[int]) -> Optional[float]:
@@ -27,6 +29,42 @@ def _count(stats: dict[int, list], channel_id: int, times) -> None:
         entry[2] = hi if entry[2] is None else max(entry[2], hi)
 
 
+def _loss(src: Source) -> Optional[dict]:
+    """The last ``drill_twin.loss`` metadata record (indexed files), per topic, or None."""
+    if src.summary is None:
+        return None
+    found = [i for i in src.summary.metadata_indexes if i.name == LOSS_METADATA]
+    if not found:
+        return None
+    src.file.seek(found[-1].offset + 9)
+    record = Metadata.read(ReadDataStream(src.file))
+    return {topic: json.loads(text) for topic, text in record.metadata.items()}
+
+
+def recorded_loss(path: PathLike) -> Optional[dict]:
+    """Per-topic ``received``/``lost`` counts of a recording (file or bag directory), or None.
+
+    Summed over the files of a bag; None if no file has a loss record (or it is unreadable).
+    """
+    total: dict = {}
+    found = False
+    try:
+        for file in resolve_recording(path):
+            src = Source(file)
+            try:
+                loss = _loss(src)
+            finally:
+                src.close()
+            for topic, entry in (loss or {}).items():
+                found = True
+                out = total.setdefault(topic, {'received': 0, 'lost': 0})
+                out['received'] += entry.get('received', 0)
+                out['lost'] += entry.get('lost', 0)
+    except (RecordingError, OSError, ValueError):
+        return None
+    return total if found else None
+
+
 def summary(path: PathLike) -> dict:
     """Describe a recording without decoding its messages.
 
@@ -38,7 +76,9 @@ def summary(path: PathLike) -> dict:
         ``message_count``, ``start_ns``, ``end_ns``, ``duration_ns``, ``duration_s``,
         ``chunk_count``, ``compression`` (chunk compressions used) and ``topics``: per
         topic ``type``, ``count``, ``start_ns``, ``end_ns``, ``rate_hz`` (mean rate,
-        (n - 1) / span, in Hz; None below two messages) and ``offered_qos_profiles`` (YAML).
+        (n - 1) / span, in Hz; None below two messages) and ``offered_qos_profiles`` (YAML);
+        ``loss``: the recorder's per-topic ``received``/``lost``/``publishers`` (None when
+        the file has no loss record: another writer, or not finished).
     """
     src = Source(path)
     try:
@@ -89,6 +129,7 @@ def summary(path: PathLike) -> dict:
                 'message_count': sum(v['count'] for v in topics.values()),
                 'start_ns': start, 'end_ns': end, 'duration_ns': duration,
                 'duration_s': duration * 1e-9, 'chunk_count': chunk_count,
-                'compression': sorted(compression), 'topics': topics}
+                'compression': sorted(compression), 'topics': topics,
+                'loss': _loss(src)}
     finally:
         src.close()

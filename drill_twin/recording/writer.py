@@ -3,6 +3,8 @@
 Profile ``ros2``, complete ``ros2msg`` schemas, ``cdr`` channels with QoS and type-hash
 metadata, indexed zstd chunks and a ``rosbag2`` metadata record (written at open and at
 finish); a chunk is flushed once ``flush_interval_s`` old (docs/design.md, recording format).
+A failed write (a full disk) cuts the file back to its last complete record and stops the
+writer: the file then reads back as an unfinished recording up to there.
 """
 from __future__ import annotations
 
@@ -27,6 +29,40 @@ from drill_twin.recording.format import MSG_OVERHEAD, PathLike, ROSBAG2_METADATA
 _COMPRESSION = {'zstd': CompressionType.ZSTD, 'lz4': CompressionType.LZ4,
                 'none': CompressionType.NONE}
 _U64, _U32 = 2 ** 64, 2 ** 32
+#: name of the metadata record holding the recorder's per-topic loss accounting
+LOSS_METADATA = 'drill_twin.loss'
+
+
+class _File:
+    """Unbuffered output that cuts a failed write back to the end of the last whole write."""
+
+    def __init__(self, path: str, overwrite: bool) -> None:
+        flags = os.O_WRONLY | os.O_CREAT | (os.O_TRUNC if overwrite else os.O_EXCL)
+        self.fd = os.open(path, flags, 0o666)
+        self.pos = 0
+
+    def write(self, data: bytes) -> int:
+        view = memoryview(data)
+        try:
+            while view:
+                view = view[os.write(self.fd, view):]
+        except OSError:
+            os.ftruncate(self.fd, self.pos)
+            os.lseek(self.fd, self.pos, os.SEEK_SET)
+            raise
+        self.pos += len(data)
+        return len(data)
+
+    def tell(self) -> int:
+        return self.pos
+
+    def flush(self) -> None:
+        pass
+
+    def close(self) -> None:
+        if self.fd >= 0:
+            os.close(self.fd)
+            self.fd = -1
 
 
 def _qos_text(qos: Any) -> str:
@@ -133,7 +169,7 @@ class McapRecorder:
             raise RecordingError(f'flush_interval_s={flush_interval_s!r} must be > 0 s or None')
         self.path = os.fspath(path)
         try:
-            self._stream = open(self.path, 'wb' if overwrite else 'xb')
+            self._stream = _File(self.path, overwrite)
         except FileExistsError:
             raise RecordingError(
                 f'refusing to overwrite existing recording {self.path!r} '
@@ -153,14 +189,21 @@ class McapRecorder:
         self._start_ns: Optional[int] = None
         self._end_ns = 0
         self._finished = False
+        #: why writing stopped (a full disk...), None while the file is sound
+        self.error: Optional[str] = None
+        self._saved = 0  # messages in complete chunks on disk
         # Size-based chunking is done here (so every closed chunk is also flushed to the OS);
         # the Writer's own threshold is set out of reach.
         self._writer = Writer(self._stream, chunk_size=2 ** 62,
                               compression=_COMPRESSION[compression])
-        self._writer.start(profile='ros2', library=f'drill_twin; {LIBRARY_IDENTIFIER} '
-                           f'mcap-ros2-support/{mcap_ros2.__version__}')
-        self._write_bag_metadata()
-        self._stream.flush()
+        try:
+            self._writer.start(profile='ros2', library=f'drill_twin; {LIBRARY_IDENTIFIER} '
+                               f'mcap-ros2-support/{mcap_ros2.__version__}')
+            self._write_bag_metadata()
+        except OSError as exc:
+            self._stream.close()
+            raise RecordingError(
+                f'cannot write recording {self.path!r}: {exc.strerror or exc}') from None
 
     def __enter__(self) -> 'McapRecorder':
         """Return self."""
@@ -296,9 +339,23 @@ class McapRecorder:
                 self._flush_chunk()
 
     def _flush_chunk(self) -> None:
-        self._writer.flush()  # closes the chunk, writes its index, flushes the stream
+        try:
+            self._writer.flush()  # closes the chunk, writes its index and the stream
+        except OSError as exc:
+            self._fail(exc)
         self._chunk_bytes = 0
         self._chunk_t0 = None
+        self._saved = sum(entry.count for entry in self._topics.values())
+
+    def _fail(self, exc: OSError) -> None:
+        """Stop writing after an OS error: the file keeps its last complete record."""
+        self._finished = True
+        self._stream.close()
+        self.error = (f'{self.path}: {exc.strerror or exc}; recording stopped with '
+                      f'{self._saved} messages ({self._stream.pos / 1e6:.1f} MB) saved up to '
+                      'the last complete chunk (they read back; '
+                      'drill_twin.recording.recover.recover() indexes them)')
+        raise RecordingError(self.error) from None
 
     def flush(self) -> None:
         """Close the open chunk and hand everything written so far to the OS (no fsync)."""
@@ -306,7 +363,19 @@ class McapRecorder:
             self._check_open()
             self._flush_chunk()
 
+    def add_metadata(self, name: str, data: Mapping[str, str]) -> None:
+        """Close the open chunk and write a metadata record (``name``, string map) after it."""
+        with self._lock:
+            self._check_open()
+            self._flush_chunk()
+            try:
+                self._writer.add_metadata(name, dict(data))
+            except OSError as exc:
+                self._fail(exc)
+
     def _check_open(self) -> None:
+        if self.error:
+            raise RecordingError(self.error)
         if self._finished:
             raise RecordingError(f'recording {self.path!r} is already finished')
 
@@ -345,14 +414,20 @@ class McapRecorder:
             'serialized_metadata': yaml.safe_dump(meta, sort_keys=False)})
 
     def finish(self) -> None:
-        """Write the last chunk, the summary and the footer, and close the file."""
+        """Write the last chunk, the summary and the footer, and close the file.
+
+        Raises RecordingError (:attr:`error`) if the disk fills up meanwhile; the file then
+        ends at its last complete record.
+        """
         with self._lock:
             if self._finished:
                 return
+            self._flush_chunk()
             self._finished = True
             try:
-                self._writer.flush()
                 self._write_bag_metadata()
                 self._writer.finish()
+            except OSError as exc:
+                self._fail(exc)
             finally:
                 self._stream.close()
