@@ -6,7 +6,7 @@ import json
 import numpy as np
 import pytest
 
-from drill_twin.analysis.estimation import nis_band
+from drill_twin.model.estimator import nis_band
 from drill_twin.cli.main import main
 from drill_twin.config import Config
 from drill_twin.contract.messages import encoder

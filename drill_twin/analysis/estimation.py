@@ -13,10 +13,10 @@ from pathlib import Path
 from typing import Any, Optional, Sequence
 
 import numpy as np
-from scipy.stats import chi2
 
 from drill_twin.analysis.figures import new_figure, save_png
 from drill_twin.analysis.run import RunAnalysis, Series
+from drill_twin.model.estimator import nis_band
 from drill_twin.recording.dataset import Recording
 from drill_twin.recording.reader import iter_messages
 
@@ -59,11 +59,6 @@ class Estimation:
         return {'innovation': self.innovation,
                 'parameters': {k: p.to_json() for k, p in self.parameters.items()},
                 'orbit_vs_measured': self.orbit}
-
-
-def nis_band(dof: int, level: float = 0.95) -> tuple[float, float]:
-    """Two-sided ``level`` band of a chi-square variable with ``dof`` degrees of freedom."""
-    return (float(chi2.ppf((1 - level) / 2, dof)), float(chi2.ppf((1 + level) / 2, dof)))
 
 
 def innovation_stats(rec: Recording, span: tuple[float, float]) -> Optional[dict[str, Any]]:
