@@ -3,7 +3,8 @@
 Side by side on one file (simulated first unless ``--recording``): the columnar read of
 the contract topics, ``load_recording`` (columns, time base, sampling flags), the mcap
 library's Python reader iterating the messages without decoding, and rosbags decoding the
-contract topics (one run each for the slow readers); then the peak memory of
+contract topics (one run each for the slow readers), in wall and CPU time (all threads;
+the share of a loaded machine this process got does not enter it); then the peak memory of
 ``load_recording`` in a fresh process (peak RSS, ``VmHWM``, over the import baseline, and
 the tracemalloc peak) against the bytes of the decoded arrays.
 Run: ``python bench/bench_read.py [--duration 60] [--repeats 5] [--recording FILE.mcap]``.
@@ -17,6 +18,7 @@ import statistics
 import subprocess
 import sys
 import tempfile
+import time
 import warnings
 
 from common import arg_parser, timed
@@ -101,13 +103,19 @@ def main(argv=None):
                 ('load_recording', lambda: load_recording(path), args.repeats),
                 ('mcap reader, no decoding', lambda: _mcap_iterate(path), 1),
                 ('rosbags decoding the contract topics', lambda: _rosbags_decode(path), 1)):
-            med = statistics.median(timed(fn)[1] for _ in range(repeats))
-            rows.append((name, med, repeats))
-        base = rows[0][1]
-        print(f'{"reader":<40}{"runs":>5}{"s":>9}{"M msg/s":>9}{"x columnar":>12}')
-        for name, med, repeats in rows:
-            print(f'{name:<40}{repeats:>5}{med:>9.3f}{n_contract / med / 1e6:>9.2f}'
-                  f'{med / base:>12.1f}')
+            walls, cpus = [], []
+            for _ in range(repeats):
+                cpu = time.process_time()
+                walls.append(timed(fn)[1])
+                cpus.append(time.process_time() - cpu)
+            rows.append((name, statistics.median(walls), statistics.median(cpus), repeats))
+        base, base_cpu = rows[0][1], rows[0][2]
+        print(f'{"reader":<38}{"runs":>5}{"s":>8}{"M msg/s":>9}{"x col.":>8}{"CPU s":>8}'
+              f'{"M msg/CPU-s":>13}{"x col.":>8}')
+        for name, med, cpu, repeats in rows:
+            print(f'{name:<38}{repeats:>5}{med:>8.3f}{n_contract / med / 1e6:>9.2f}'
+                  f'{med / base:>8.1f}{cpu:>8.3f}{n_contract / cpu / 1e6:>13.2f}'
+                  f'{cpu / base_cpu:>8.1f}')
         load = _peak(path)
         grown = (load['peak_kb'] - load['base_kb']) * 1024
         print(f'peak memory of load_recording: {grown / 1e6:.0f} MB above the import '
