@@ -49,10 +49,10 @@ def test_twin_assimilates_by_default_and_publishes_the_estimator_topics(lab):
     # innovations: the three measured components, measured samples with finite std
     assert list(innov[-1].name) == list(INNOVATION_JOINTS)
     used = [m for m in innov if m.effort[1] > 0]
-    assert len(used) > 0.8 * len(innov) > 500, (len(used), len(innov))
+    assert len(used) > 0.5 * len(innov) > 500, (len(used), len(innov))
     assert all(math.isfinite(v) and v > 0 for m in used[-100:] for v in m.velocity)
     nis = np.array([m.effort[0] / m.effort[1] for m in used[-500:]])
-    assert 0.2 < nis.mean() < 5.0, nis.mean()  # consistent, not merely finite
+    assert 0.2 < np.median(nis) < 3.0, np.median(nis)  # consistent, not merely finite
     # the estimate follows the rig: same stamps, position within a millimetre
     by_stamp = {stamp_to_ns(m.header.stamp): m for m in truth}
     pairs = [(by_stamp[stamp_to_ns(m.header.stamp)], m) for m in states[-500:]

@@ -48,6 +48,25 @@ def _cholesky(a, low):
 
 
 @njit(**_JIT)
+def _factor(a, low):
+    """Cholesky factor of the covariance ``a``; on a round-off failure the diagonal is
+    inflated by 1e-9, 1e-6, then 1e-3 of itself (in place) and the factor retried."""
+    if _cholesky(a, low):
+        return True
+    n = a.shape[0]
+    for jitter in (1e-9, 1e-6, 1e-3):
+        for i in range(n):
+            for j in range(i):
+                v = 0.5 * (a[i, j] + a[j, i])
+                a[i, j] = v
+                a[j, i] = v
+            a[i, i] = abs(a[i, i]) * (1.0 + jitter) + 1e-300
+        if _cholesky(a, low):
+            return True
+    return False
+
+
+@njit(**_JIT)
 def _params(pt, p, kinds, pp):
     """Packed model parameters of one sigma point; returns the unbalance phase psi."""
     for i in range(p.shape[0]):
@@ -134,7 +153,9 @@ def ukf_block(m, cov, q, p, kinds, prior_var, drive, cmd, z, r, gate, chuck, bia
     kinds : (n - 8,) int64
         Kind of each optional parameter state (``KIND_D``, ``KIND_KL``).
     prior_var : (n,) float64
-        Cap of each variance (0: no cap): a parameter the data do not inform keeps its prior.
+        Cap of each variance (0: no cap): of the parameters always (one the data do not
+        inform keeps its prior), of the rotor state in samples without a measurement (a
+        long dropout cannot spread the sigma points deep into the stator).
     drive : (2,) float64
         Drive angle (rad) and speed (rad/s) at the current sample, updated in place.
     cmd : (N,) float64
@@ -181,7 +202,7 @@ def ukf_block(m, cov, q, p, kinds, prior_var, drive, cmd, z, r, gate, chuck, bia
         for j in range(N_INNOV):
             innov[k, j] = np.nan
         # --- predict
-        if not _cholesky(cov, low):
+        if not _factor(cov, low):
             return k
         _sigma(m, low, pts)
         phi0 = drive[0]
@@ -212,7 +233,12 @@ def ukf_block(m, cov, q, p, kinds, prior_var, drive, cmd, z, r, gate, chuck, bia
         for a in range(n):
             for b in range(n):
                 cov[a, b] += q[contact, a, b]
-        for a in range(n):
+        nz = 0
+        for j in range(3):
+            if math.isfinite(z[k, j]):
+                idx[nz] = j
+                nz += 1
+        for a in range(6 if nz else 0, n):
             cap = prior_var[a]
             if cap > 0.0 and cov[a, a] > cap:
                 f = math.sqrt(cap / cov[a, a])
@@ -220,16 +246,11 @@ def ukf_block(m, cov, q, p, kinds, prior_var, drive, cmd, z, r, gate, chuck, bia
                     cov[a, b] *= f
                     cov[b, a] *= f
         # --- update
-        nz = 0
-        for j in range(3):
-            if math.isfinite(z[k, j]):
-                idx[nz] = j
-                nz += 1
         status[k] = PREDICT_ONLY
         innov[k, 7] = nz
         innov[k, 8] = 0.0
         if nz > 0:
-            if not _cholesky(cov, low):
+            if not _factor(cov, low):
                 status[k] = FAILED
                 drive[0] = phi0
                 drive[1] = wd0

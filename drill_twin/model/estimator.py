@@ -114,8 +114,9 @@ class Estimator:
         self.prior_std = np.array([e.position_std] * 2 + [e.twist_std]
                                   + [e.velocity_std] * 2 + [e.spin_std] + par_std)
         n = len(self.prior_std)
-        self.prior_var = np.zeros(n)
-        self.prior_var[6:] = self.prior_std[6:] ** 2
+        # no parameter variance beyond the prior (a parameter the data do not inform keeps
+        # its prior); no state variance beyond it while predicting without measurements
+        self.prior_var = self.prior_std ** 2
         dt = 1.0 / self.sample_rate
         q = np.zeros((2, n, n))
         for c, lateral in enumerate((e.accel_noise, e.contact_accel_noise)):
@@ -192,12 +193,6 @@ class Estimator:
         self._recent.append(np.column_stack([z[:, :2], phi]))
         while sum(len(r) for r in self._recent) > WHIRL_SAMPLES + len(self._recent[0]):
             self._recent.pop(0)
-
-    def align_drive(self, angle: float) -> None:
-        """Set the drive angle (rad) of the newest sample, turning the rotor with it."""
-        delta = angle - self.drive[0]
-        self.drive[0] = angle
-        self.mean[2] += delta
 
     def step(self, omega: np.ndarray, z: np.ndarray, r: np.ndarray | None = None
              ) -> StepResult:

@@ -33,6 +33,9 @@ MODEL_TOPICS = ('/twin/state', '/twin/mud_force', '/twin/contact_force')
 MIN_PUBLISH_RATE = 0.01
 #: why a /rig/accel or /rig/torque message is refused (counted in /twin/performance)
 MEASUREMENT_DROPS = ('nan', 'duplicate', 'late', 'off_grid', 'wrong_frame')
+#: a skipped backlog up to this long (s) is predicted through (no output), a longer one
+#: resets the rotor state (the parameter estimates are kept)
+MAX_PREDICT_GAP = 5.0
 #: a change of these keys restarts the filter from its (new) prior
 PRIOR_SECTIONS = ('estimator.', 'unbalance.', 'mud.', 'shaft.')
 
@@ -254,29 +257,36 @@ class TwinNode(ModelNode):
         for old in [i for i in self._meas if i <= k]:
             del self._meas[old]
 
-    def _advance(self, n: int, omega: np.ndarray) -> Outputs | None:
-        if not self.assimilating:
-            return super()._advance(n, omega)
-        c0 = time.process_time()
-        phi, omega0 = self._track_at(self._k)
-        if self._k != self._filtered_k:  # a skipped backlog: the state is stale, not the
-            self.estimator.reset(phi, omega0, keep_parameters=True)  # parameters
-        elif len(self.track):
-            self.estimator.align_drive(phi)  # the drive's own angle, not its integral
-        self._filtered_k = self._k + n
+    def _measurements(self, k_from: int, n: int) -> tuple[np.ndarray, np.ndarray]:
+        """Readings (NaN: missing) and variances of samples ``k_from`` .. ``k_from + n - 1``;
+        older ones are forgotten."""
         s = self.cfg.sensors
         z = np.full((n, 3), np.nan)
         r = np.tile([s.accel_noise ** 2 + s.accel_resolution ** 2 / 12] * 2
                     + [self.estimator.torque_variance], (n, 1))
         for i in range(n):
-            row = self._meas.pop(self._k + 1 + i, None)
+            row = self._meas.pop(k_from + i, None)
             if row is not None:
                 z[i] = row[:3]
                 if not math.isnan(row[3]):
                     r[i, :2] = row[3]
-        for old in [i for i in self._meas if i <= self._k]:
+        for old in [i for i in self._meas if i < k_from + n]:
             del self._meas[old]
-        res = self.estimator.step(omega, z, r)
+        return z, r
+
+    def _advance(self, n: int, omega: np.ndarray) -> Outputs | None:
+        if not self.assimilating:
+            return super()._advance(n, omega)
+        c0 = time.process_time()
+        gap = self._k - self._filtered_k
+        if 0 < gap <= MAX_PREDICT_GAP * self.rate:  # a skipped backlog: filter through it
+            self.estimator.step(self.track.omega_at(
+                self._sample_times(self._filtered_k + 1, self._k)),
+                *self._measurements(self._filtered_k + 1, gap))
+        elif gap:                                    # too long: the state is stale, not
+            self.estimator.reset(*self._track_at(self._k), keep_parameters=True)  # the params
+        self._filtered_k = self._k + n
+        res = self.estimator.step(omega, *self._measurements(self._k + 1, n))
         failed = int((res.status == FAILED).sum())
         if failed:
             st = self.stats
