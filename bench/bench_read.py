@@ -1,7 +1,8 @@
 """Reading a contract recording: the columnar reader against mcap's and rosbags' readers.
 
 Side by side on one file (simulated first unless ``--recording``): the columnar read of
-the contract topics, ``load_recording`` (columns, time base, sampling flags), the mcap
+the contract topics, ``load_recording`` (columns, time base, sampling flags), the linear
+reader with a Python call per message (``extract.read_raw``, the unindexed-file path), the mcap
 library's Python reader iterating the messages without decoding, and rosbags decoding the
 contract topics (one run each for the slow readers), in wall and CPU time (all threads;
 the share of a loaded machine this process got does not enter it); then the peak memory of
@@ -26,6 +27,7 @@ from drill_twin.cli.main import main as cli_main
 from drill_twin.contract import TOPICS
 from drill_twin.recording.columnar import read_columnar
 from drill_twin.recording.dataset import load_recording
+from drill_twin.recording.extract import read_raw
 from drill_twin.recording.summary import summary
 
 _PEAK = """
@@ -101,6 +103,8 @@ def main(argv=None):
                 ('columnar read (contract topics)',
                  lambda: read_columnar([path], list(TOPICS), None, None), args.repeats),
                 ('load_recording', lambda: load_recording(path), args.repeats),
+                ('per-message raw reader (read_raw)',
+                 lambda: read_raw([path], list(TOPICS), None, None), 1),
                 ('mcap reader, no decoding', lambda: _mcap_iterate(path), 1),
                 ('rosbags decoding the contract topics', lambda: _rosbags_decode(path), 1)):
             walls, cpus = [], []
