@@ -16,11 +16,7 @@ import pytest
 from drill_twin.recording.format import RecordingWarning
 from drill_twin.recording.reader import iter_messages
 
-# On a loaded machine the lab's executor did not return to its stop check after the
-# recorder stopped (the same stop path as the signals' under overload): not fixed yet.
-pytestmark = [pytest.mark.slow, pytest.mark.xfail(
-    reason='the saturated EventsExecutor spin does not return to the stop check',
-    strict=False)]
+pytestmark = pytest.mark.slow
 
 
 @pytest.fixture
@@ -55,3 +51,6 @@ def test_a_full_disk_stops_the_lab_cleanly(small_fs):
         warnings.simplefilter('ignore', RecordingWarning)
         topics = [topic for topic, *_ in iter_messages(rec)]
     assert topics.count('/rig/accel') > 1000
+    saved = int(errors[0].split(' messages (')[0].rsplit(' ', 1)[1])
+    assert len(topics) == saved          # every message the error line counts reads back
+    assert 'controlled stop' in done.stderr or 'servo drive shut down' in done.stderr

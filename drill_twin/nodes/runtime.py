@@ -48,6 +48,8 @@ def spin_until(executor, until: Callable[[], bool] | None = None,
     Also stops when the executor's context shuts down. Bounded slices are what make
     SIGINT work with every executor: a Python signal handler only runs when control is
     back in the interpreter, and the EventsExecutor's ``spin()`` never returns there.
+    Each slice ends by a future completed from a timer thread: the EventsExecutor does
+    not honour its own timeout while callbacks are always ready (an overloaded lab).
 
     Parameters
     ----------
@@ -65,12 +67,18 @@ def spin_until(executor, until: Callable[[], bool] | None = None,
         ``until()`` at the end (False without ``until``).
     """
     done = until if until is not None else (lambda: False)
-    never = Future()
     deadline = None if timeout is None else time.monotonic() + timeout
     context = executor.context
     while not done() and context.ok():
         left = slice_s if deadline is None else min(slice_s, deadline - time.monotonic())
-        executor.spin_until_future_complete(never, timeout_sec=max(left, 0.0))
+        wake = Future()
+        timer = threading.Timer(max(left, 1e-3), wake.set_result, (None,))
+        timer.daemon = True
+        timer.start()
+        try:
+            executor.spin_until_future_complete(wake, timeout_sec=max(left, 0.0) + 1.0)
+        finally:
+            timer.cancel()
         if left <= 0:
             break
     return bool(done())
