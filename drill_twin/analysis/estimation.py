@@ -197,6 +197,8 @@ def estimation_figures(out: Path, runs: Sequence[RunAnalysis]) -> dict[str, str]
                 ax.axhline(p.prior, color='k', ls='--', lw=0.8, label='prior')
             ax.set_ylabel(f'{key}\n({p.unit})', fontsize=8)
             ax.grid(True, lw=0.3)
+            if row == len(est.parameters) - 1:
+                ax.set_xlabel('time (s)')
         ax = fig.add_subplot(grid[:, 2 * col + 1])
         ax.set_aspect('equal')
         if est.orbit_lines is not None:
