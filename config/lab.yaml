@@ -10,6 +10,10 @@ servo_drive:
   ros__parameters:
     # the live lab feeds the drive at 10 Hz: if commands stop for 1 s the drive ramps to 0
     watchdog_timeout: 1.0
+    # only the lab's operator commands the drive (README, "Security"); the e-stop stays
+    # open to every node
+    allowed_commanders: [operator]
+    estop_open_to_all: true
     drive.max_speed: 31.416
     drive.max_acceleration: 10.0
 rig:

@@ -162,11 +162,13 @@ class _Lab:
                    signal_handler_options=SignalHandlerOptions.NO)
         self.nodes: list = []
         try:  # labs do not meet by accident: another drive on this domain is an error
-            refuse_second_drive(self.context)
+            self.claim = refuse_second_drive(self.context)
         except BaseException:
             rclpy.try_shutdown(context=self.context)
             raise
         self.executor = make_executor(args.executor, context=self.context)
+        self._halt = threading.Event()
+        self._threads: list = []
 
     def __enter__(self) -> '_Lab':
         return self
@@ -177,6 +179,10 @@ class _Lab:
 
         from drill_twin.nodes.runtime import close_nodes, stop_nodes
         try:
+            self._halt.set()
+            for thread, executor in self._threads:
+                thread.join(2.0)
+                executor.shutdown()
             stop_nodes(self.nodes)
             close_nodes(self.nodes, self.executor)
         finally:
@@ -187,6 +193,20 @@ class _Lab:
         node = node_class(context=self.context, parameter_overrides=list(overrides), **kwargs)
         self.nodes.append(node)
         self.executor.add_node(node)
+        return node
+
+    def add_in_thread(self, node_class, overrides=()):
+        """A node with its own executor on its own thread: its timers keep their rate
+        whatever load the main executor carries (the drive's control loop and watchdog)."""
+        from drill_twin.nodes.runtime import make_executor, spin_until
+        node = node_class(context=self.context, parameter_overrides=list(overrides))
+        self.nodes.append(node)
+        executor = make_executor('single', context=self.context)
+        executor.add_node(node)
+        thread = threading.Thread(target=spin_until, args=(executor, self._halt.is_set),
+                                  name=node.get_name(), daemon=True)
+        thread.start()
+        self._threads.append((thread, executor))
         return node
 
     def spin(self, until, timeout: float) -> bool:

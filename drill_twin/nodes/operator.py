@@ -53,6 +53,9 @@ class OperatorNode(Node):
                     self.enabled = True
                     self._t0 = time.monotonic()
                     self.get_logger().info('drive enabled; profile started')
+                elif result is not None:  # retried every tick (e.g. the drive's allow-list)
+                    self.get_logger().warning(f'drive enable refused: {result.message}',
+                                              throttle_duration_sec=5.0)
             return
         t = time.monotonic() - self._t0
         if t >= self.duration:

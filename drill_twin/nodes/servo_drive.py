@@ -37,6 +37,7 @@ from std_srvs.srv import SetBool, Trigger
 from drill_twin.config import param_metadata
 from drill_twin.model.drive import DriveController
 from drill_twin.errors import CommandRejected
+from drill_twin.nodes.access import CommandGate, refuse_second_drive
 from drill_twin.nodes.messages import TopicWriter, sample_columns
 from drill_twin.nodes.qos import COMMAND_QOS, STATE_QOS
 from drill_twin.nodes.runtime import run_nodes
@@ -59,6 +60,11 @@ DRIVE_EXTRAS = {
         desc='/drive/state rate (also the control-loop step rate)')),
     'enabled_on_start': (False, param_metadata('bool', read_only=True,
                                                desc='enable the drive at start-up')),
+    'allowed_commanders': ([], param_metadata(
+        '-', read_only=True, desc='node names obeyed on drive/command, enable and reset '
+        '(name, /ns/name or *; empty: every node); see nodes/access.py')),
+    'estop_open_to_all': (True, param_metadata(
+        'bool', read_only=True, desc='every node may trigger drive/estop')),
 }
 
 
@@ -120,6 +126,7 @@ class ServoDriveNode(Node):
         self.create_service(Trigger, 'drive/reset', self._on_reset)
         self._timer = self.create_timer(1.0 / self.params['publish_rate'], self._tick)
         self._closed = False
+        self.access = CommandGate(self, self.params['allowed_commanders'] or ['*'])
         watchdog = self.controller.watchdog_timeout
         self.get_logger().info(
             f'servo drive {"enabled" if self.controller.enabled else "disabled"}: '
@@ -149,7 +156,8 @@ class ServoDriveNode(Node):
 
     def _on_command(self, msg: Float64) -> None:
         try:
-            self.controller.command(msg.data)
+            if self.access.topic_allowed('/drive/command'):
+                self.controller.command(msg.data)
         except CommandRejected as exc:
             self.get_logger().warning(f'{exc} ({self.controller.rejected} refused so far)',
                                       throttle_duration_sec=1.0)
@@ -167,6 +175,8 @@ class ServoDriveNode(Node):
             self._effort_ns = self.get_clock().now().nanoseconds
 
     def _on_enable(self, request, response):
+        if not self.access.service_allowed('/drive/enable'):
+            return self._refused(response)
         try:
             self.controller.enable(request.data)
             response.success = True
@@ -178,7 +188,15 @@ class ServoDriveNode(Node):
             self.get_logger().warning(response.message)
         return response
 
+    def _refused(self, response):
+        response.success = False
+        response.message = 'refused: caller not on allowed_commanders'
+        return response
+
     def _on_estop(self, request, response):
+        if (not self.params['estop_open_to_all']
+                and not self.access.service_allowed('/drive/estop')):
+            return self._refused(response)
         self.controller.estop()
         response.success = True
         response.message = 'e-stop latched: ramping to 0, commands refused until reset'
@@ -186,6 +204,8 @@ class ServoDriveNode(Node):
         return response
 
     def _on_reset(self, request, response):
+        if not self.access.service_allowed('/drive/reset'):
+            return self._refused(response)
         was = self.controller.estopped
         self.controller.reset()
         response.success = True
@@ -291,7 +311,13 @@ class ServoDriveNode(Node):
 
 def main(args: list[str] | None = None) -> int:
     """``servo_drive`` executable."""
-    return run_nodes([ServoDriveNode], args, prog='servo_drive')
+    def checked_drive() -> ServoDriveNode:
+        claim = refuse_second_drive()  # two drives on one domain: exit 2; look first
+        drive = ServoDriveNode()
+        claim.destroy_node()
+        return drive
+
+    return run_nodes([checked_drive], args, prog='servo_drive')
 
 
 if __name__ == '__main__':
