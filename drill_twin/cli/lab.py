@@ -257,7 +257,7 @@ def _run_live(args, profile) -> dict:
         common = _overrides(args.set)
         recorder = lab.recorder(args)
         add_foxglove(lab, args)
-        drive = lab.add(ServoDriveNode)
+        drive = lab.add_in_thread(ServoDriveNode)
         lab.add(RigNode, common + _overrides(args.rig_set))
         sensors = _overrides(args.set, args.rig_set, prefix='sensors.')
         lab.add(AccelerometerNode, sensors)

@@ -408,6 +408,7 @@ class RecorderNode(Node):
         self._closed = True
         for timer in (self._discovery_timer, self._flush_timer):
             timer.cancel()
+        self._drain()
         loss = self._loss_record()
         with self._lock:
             subs, self._subs = list(self._subs.values()), {}
@@ -434,6 +435,21 @@ class RecorderNode(Node):
         self._log(f'closed {self.output}: {sum(counts.values())} messages ({text})'
                   + (f'; {self.before_clock} received before the first /clock not recorded'
                      if self.before_clock else ''))
+
+    def _drain(self) -> None:
+        """Record what the subscriptions received but no executor handed over yet."""
+        with self._lock:
+            subs = list(self._subs.values())
+        for sub in subs:
+            for _ in range(self._depth):
+                try:
+                    with sub.handle:
+                        taken = sub.handle.take_message(sub.msg_type, sub.raw)
+                except Exception:  # context already shut down
+                    break
+                if taken is None or self.error:
+                    break
+                sub.callback(taken)
 
     def _log(self, text: str, error: bool = False) -> None:
         # After SIGINT/SIGTERM the context is already shut down and the node logger's
