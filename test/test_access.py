@@ -2,8 +2,10 @@
 from __future__ import annotations
 
 import os
+import re
 import subprocess
 import sys
+import threading
 
 import pytest
 
@@ -135,15 +137,55 @@ def test_empty_allow_list_obeys_every_node(lab):
     assert drive.controller.target == 1.0 and not drive.access.acl.refused
 
 
+def check_from_another_context(lab, wait: float, name: str = 'check'):
+    """check_no_other_drive from a second participant while the lab spins; its exception."""
+    import rclpy
+    from rclpy.node import Node
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx)
+    result = []
+
+    def run():
+        try:
+            check_no_other_drive(Node(name, context=ctx), wait)
+            result.append(None)
+        except DomainConflict as exc:
+            result.append(exc)
+
+    thread = threading.Thread(target=run)
+    try:
+        thread.start()
+        assert lab.spin_until(lambda: result, wait + 10.0)
+    finally:
+        thread.join(wait + 10.0)
+        rclpy.try_shutdown(context=ctx)
+    return result[0]
+
+
 def test_another_drive_on_the_domain_is_found_and_named(lab):
-    probe = lab.probe('check')
-    check_no_other_drive(probe, wait=0.5)                      # nothing there: no error
+    assert check_from_another_context(lab, 0.5) is None          # nothing there: no error
     lab.add(ServoDriveNode)
+    exc = check_from_another_context(lab, 4.0)
+    assert isinstance(exc, DomainConflict)
+    assert re.search(r'another drive is on ROS domain \d+: /servo_drive .*--domain-id', str(exc))
+
+
+def test_a_dead_drive_left_in_the_graph_does_not_count(lab):
+    drive = lab.add(ServoDriveNode)
+    probe = lab.probe('check')
     states = []
     probe.create_subscription(JointState, 'drive/state', states.append, 10)
     assert lab.spin_until(lambda: states, 5.0)
-    with pytest.raises(DomainConflict, match=r'/servo_drive .*--domain-id'):
-        check_no_other_drive(probe, wait=3.0)
+    drive.close()                   # stops publishing; its endpoints stay, as a killed one's
+    assert check_from_another_context(lab, 2.0) is None
+
+
+def test_an_earlier_claim_wins(lab):
+    from drill_twin.nodes.access import claim_name
+    first = lab.probe(claim_name())
+    exc = check_from_another_context(lab, 4.0, claim_name())
+    assert isinstance(exc, DomainConflict) and 'a drive starting up' in str(exc)
+    assert first.get_name() in str(exc)
 
 
 def test_the_servo_drive_executable_refuses_a_second_drive(lab):

@@ -20,7 +20,10 @@ import time
 from typing import Iterable
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
+from rclpy.qos import qos_profile_sensor_data
+from sensor_msgs.msg import JointState
 
 from drill_twin.errors import DrillTwinError
 from drill_twin.model.access import UNKNOWN_NODE, AllowList
@@ -101,25 +104,46 @@ def claim_key(name: str) -> tuple[int, int] | None:
 def check_no_other_drive(node: Node, wait: float = DISCOVERY_WAIT) -> None:
     """Watch the graph for ``wait`` s; raise DomainConflict naming another drive if one is there.
 
-    Call it before the caller's own drive exists (a second drive of the same name is only
-    told apart that way). The graph is filled by the middleware's threads: no spinning needed.
+    A drive counts when the graph shows it *and* ``/drive/state`` messages arrive (a drive
+    killed less than a lease ago, 20 s in Fast DDS, stays in the graph but sends nothing), a
+    claim (:func:`claim_name`) earlier than ``node``'s own whenever it is in the graph.
+    Spins ``node`` on a private executor: it must not be in another one. Call it before the
+    caller's own drive exists (a second drive of the same name is only told apart that way).
     """
-    deadline = time.monotonic() + wait
-    while True:
-        found = other_drives(node)
-        named = found and not any(UNKNOWN_NODE in f for f in found)
-        if named or time.monotonic() >= deadline:
-            break
-        time.sleep(0.1)  # a node's name reaches the graph after its endpoints
-    if found:
-        found = ['a node the graph does not name yet' if UNKNOWN_NODE in f
-                 else f'a drive starting up ({f})' if claim_key(f.rsplit('/', 1)[-1])
-                 else f for f in found]
-        domain = node.context.get_domain_id()
-        raise DomainConflict(
-            f'another drive is on ROS domain {domain}: {", ".join(found)} (host unknown: the '
-            f'ROS graph names nodes, not hosts); run on a free domain, e.g. '
-            f'--domain-id {domain + 1 if domain < 232 else 1}, or stop the other drive')
+    states = []
+    sub = node.create_subscription(JointState, DRIVE_STATE_TOPIC, states.append,
+                                   qos_profile_sensor_data)
+    executor = SingleThreadedExecutor(context=node.context)
+    executor.add_node(node)
+    t0 = time.monotonic()
+    seen_at = None
+    try:
+        while True:
+            found = other_drives(node)
+            claims = [f for f in found if claim_key(f.rsplit('/', 1)[-1])]
+            named = found and not any(UNKNOWN_NODE in f for f in found)
+            now = time.monotonic()
+            if found and seen_at is None:
+                seen_at = now
+            if claims and named or (named and states):
+                break
+            # wait the discovery time, and a while longer for a drive the graph shows
+            if now - t0 >= wait and (seen_at is None or now - seen_at >= 1.5):
+                break
+            executor.spin_once(timeout_sec=0.1)  # a node's name follows its endpoints
+    finally:
+        executor.remove_node(node)
+        executor.shutdown()
+        node.destroy_subscription(sub)
+    if not claims and not states:
+        return
+    found = ['a node the graph does not name yet' if UNKNOWN_NODE in f
+             else f'a drive starting up ({f})' if f in claims else f for f in found]
+    domain = node.context.get_domain_id()
+    raise DomainConflict(
+        f'another drive is on ROS domain {domain}: {", ".join(found)} (host unknown: the '
+        f'ROS graph names nodes, not hosts); run on a free domain, e.g. '
+        f'--domain-id {domain + 1 if domain < 232 else 1}, or stop the other drive')
 
 
 def refuse_second_drive(context=None, wait: float = DISCOVERY_WAIT) -> Node:
@@ -189,8 +213,9 @@ class CommandGate:
         drives = publisher_nodes(self.node, DRIVE_STATE_TOPIC)
         if len(drives) > 1:  # one started despite the start-up check (at the same moment)
             self.node.get_logger().error(
-                f'{len(drives)} publishers of {DRIVE_STATE_TOPIC} on this domain '
-                f'({", ".join(sorted(drives))}): another drive is here; stop one of them',
+                f'{len(drives)} publishers of {DRIVE_STATE_TOPIC} in the graph '
+                f'({", ".join(sorted(drives))}): another drive is on this domain (or one '
+                'that died less than a DDS lease ago)',
                 throttle_duration_sec=10.0)
         total = self.acl.total_refused
         if not total:
