@@ -123,3 +123,4 @@ def main(argv: Optional[list[str]] = None) -> int:
             print(f'work directory kept: {workdir}')
         else:
             shutil.rmtree(workdir, ignore_errors=True)
+    return rc

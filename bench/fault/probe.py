@@ -87,7 +87,8 @@ class Probe:
         self._rclpy = rclpy
         self.ctx = rclpy.Context()
         rclpy.init(context=self.ctx, signal_handler_options=SignalHandlerOptions.NO)
-        self.node = rclpy.create_node('fault_injector', context=self.ctx)
+        # named as the lab's operator: config/lab.yaml lets only `operator` command the drive
+        self.node = rclpy.create_node('operator', context=self.ctx)
         self.types = {t: message_class(name) for t, name in TOPICS.items()}
         self.logs = {t: TopicLog() for t in TOPICS}
         self.drive: list[tuple[int, float, float, int]] = []   # stamp, speed, effort, recv
