@@ -10,7 +10,8 @@ of the twin's (config/lab.yaml). Two parts, printed as tables:
 * ``lab``: ``drill-twin lab --duration 60 --speed-rpm R --record`` with the twin
   assimilating and open loop (``--twin-set estimator.enabled=false``), the recording read
   back: /twin/state vs /rig/truth, /twin/contact_force vs /rig/truth effort, /twin/parameters
-  m*e, /twin/innovation NIS windows, CPU of the whole lab process per second.
+  m*e, /twin/innovation NIS windows, the share of the live analysis' statuses of the
+  last 20 s that warn about the rig - twin residual, CPU of the lab process per second.
 
 Run: ``python bench/bench_twin_tracking.py [--part model|lab|both] [--duration 60]``.
 """
@@ -136,10 +137,13 @@ def _read(rec):
     from drill_twin.contract.stamps import stamp_to_ns
     from drill_twin.recording.reader import iter_messages
     cols = {'/rig/truth': [], '/twin/state': [], '/twin/contact_force': [],
-            '/twin/innovation': [], '/twin/parameters': []}
+            '/twin/innovation': [], '/twin/parameters': [], '/diagnostics': []}
     for topic, _, _, _, m in iter_messages(rec, list(cols)):
         t = stamp_to_ns(m.header.stamp)
-        if topic in ('/rig/truth', '/twin/state'):
+        if topic == '/diagnostics':
+            cols[topic] += [(t, float('residual' in s.message)) for s in m.status
+                            if 'analysis' in s.name]
+        elif topic in ('/rig/truth', '/twin/state'):
             cols[topic].append((t, m.position[0], m.position[1], m.effort[0], m.effort[1]))
         elif topic == '/twin/contact_force':
             cols[topic].append((t, m.wrench.force.x, m.wrench.force.y))
@@ -159,7 +163,7 @@ def lab_case(rpm, duration, assimilate, tmp):
         cmd += ['--twin-set', 'estimator.enabled=false']
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.monotonic()
-    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=duration + 180)
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=duration + 400)
     wall = time.monotonic() - t0
     after = resource.getrusage(resource.RUSAGE_CHILDREN)
     if proc.returncode != 0:
@@ -176,8 +180,11 @@ def lab_case(rpm, duration, assimilate, tmp):
     fn_twin = np.array([cf.get(int(s[0]), np.nan) for s in tw])
     rel, radius, f_rig, f_err = tracking(t, tw[:, 1:3], tr[:, 1:3], fn_twin,
                                          np.hypot(tr[:, 3], tr[:, 4]))
+    diag = d['/diagnostics']
+    late = diag[:, 0] > diag[-1, 0] - 20e9 if len(diag) else np.zeros(0, bool)
     out = dict(rpm=rpm, assimilate=assimilate, rel=rel, radius=radius, f_rig=f_rig,
-               f_err=f_err, cpu=cpu / wall, wall=wall, me30=float('nan'), band=float('nan'))
+               f_err=f_err, cpu=cpu / wall, wall=wall, me30=float('nan'), band=float('nan'),
+               warn=float(diag[late, 1].mean()) if late.any() else float('nan'))
     if assimilate and len(d['/twin/parameters']):
         p = d['/twin/parameters']
         tp = (p[:, 0] - tr[0, 0]) / 1e9
@@ -198,14 +205,15 @@ def part_lab(args):
     tmp = Path(tempfile.mkdtemp(prefix='bench_twin_'))
     print(f'lab: {args.duration:g} s runs (drill-twin lab, config/lab.yaml)')
     print(f'{"rpm":>4} {"twin":>11} {"pos err":>8} {"orbit mm":>8} {"F_c rig N":>9} '
-          f'{"F_c err":>7} {"me@30s":>8} {"NIS ok":>6} {"CPU s/s":>8} {"wall s":>7}')
+          f'{"F_c err":>7} {"me@30s":>8} {"NIS ok":>6} {"res WARN":>8} {"CPU s/s":>8} '
+          f'{"wall s":>7}')
     for rpm in (50, 100):
         for assimilate in (True, False):
             r = lab_case(rpm, args.duration, assimilate, tmp)
             print(f'{rpm:>4} {"assimilate" if assimilate else "open loop":>11} '
                   f'{r["rel"]:>8.2%} {r["radius"] * 1e3:>8.2f} {r["f_rig"]:>9.2f} '
                   f'{r["f_err"]:>7.2%} {r["me30"]:>+8.2%} {r["band"]:>6.0%} '
-                  f'{r["cpu"]:>8.3f} {r["wall"]:>7.1f}')
+                  f'{r["warn"]:>8.0%} {r["cpu"]:>8.3f} {r["wall"]:>7.1f}')
             sys.stdout.flush()
 
 
