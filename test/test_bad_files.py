@@ -567,7 +567,10 @@ def _import(tmp_path, capsys, src: Path, mapping: str = MAP) -> tuple[int, str, 
     (bytes(range(256)) * 8, 'not UTF-8 text'),
     (b't,ax,ay\n"' + b'x' * 200_000 + b'",1,2\n', 'field larger than field limit'),
     (b't,ax,ay\n0,1,2\n0.1,1\n', 'line 3: 2 values for 3 columns'),
-    (b'hello world\nthis is text\n', 'line 2: not a number'),
+    # a second text row reads as a units row (names, then units), so text starts failing
+    # as data on line 3
+    (b'hello world\nthis is text\n', 'no data rows below the header'),
+    (b'hello world\nthis is text\nmore text\n', 'line 3: not a number'),
 ])
 def test_bad_csv(tmp_path, capsys, content, fragment):
     src = tmp_path / 'daq.csv'

@@ -67,7 +67,7 @@ def test_simulate_file_columns_rates_and_time_base(sim):
     # simulate stamps = log times, so the clock offset is 0 and t0 is the first log time
     assert rec.clock_offset_ns == 0
     assert accel.t_s(rec.t0_ns)[[0, -1]] == pytest.approx([0.001, 3.0])
-    assert set(rec.missing) == {'/twin/state', '/twin/accel'}
+    assert set(rec.missing) == {'/twin/state', '/twin/accel', '/twin/innovation'}
 
 
 def test_columns_equal_the_decoded_messages(sim):
