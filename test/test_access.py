@@ -98,6 +98,15 @@ def test_unlisted_node_is_ignored_and_counted_the_operator_obeyed(lab):
     assert drive.access.acl.refused['/intruder'] == 3
 
 
+def test_a_command_to_an_enabled_drive_from_an_unlisted_node_is_ignored(lab):
+    drive = lab.add(ServoDriveNode, params={**LAB_ACL, 'enabled_on_start': True})
+    intruder = Commander(lab, 'intruder')
+    wait_named(lab, drive, 'intruder')
+    intruder.command(3.0, drive)
+    assert drive.controller.enabled and drive.controller.target == 0.0
+    assert drive.access.acl.refused == {'/intruder': 1}
+
+
 def test_estop_is_open_to_every_node_unless_configured(lab):
     drive = lab.add(ServoDriveNode, params=LAB_ACL)
     intruder = Commander(lab, 'intruder')
@@ -129,7 +138,7 @@ def test_the_allow_list_cannot_be_changed_over_the_parameter_service(lab):
     assert drive.params['estop_open_to_all'] is True
 
 
-def test_empty_allow_list_obeys_every_node(lab):
+def test_the_default_allow_list_obeys_every_node(lab):
     drive = lab.add(ServoDriveNode)
     anyone = Commander(lab, 'anyone')
     assert anyone.enable(True).success

@@ -181,7 +181,7 @@ class CommandGate:
         self.acl = AllowList(allowed)
         self._pub = None
         node.get_logger().info(
-            'commands obeyed from ' + ('every node (allowed_commanders empty)'
+            'commands obeyed from ' + ("every node (allowed_commanders: ['*'])"
                                        if self.acl.anyone else ', '.join(self.acl.names)))
         node.create_timer(1.0, self._report)
 

@@ -143,8 +143,8 @@ class NodeParameters:
                                if md.get('read_only')}
         self._coerce_overrides()
         declared = node.declare_parameters('', [
-            # a list default is declared by type: rclpy would type an empty list BYTE_ARRAY
-            (key, T.STRING_ARRAY if isinstance(default, list) else default,
+            # an empty list default is declared by type: rclpy would type it BYTE_ARRAY
+            (key, T.STRING_ARRAY if default == [] else default,
              descriptor(key, default, md, key in ro))
             for key, (default, md) in self._specs.items()])
         self.values: dict[str, Any] = {p.name: p.value for p in declared}

@@ -60,9 +60,9 @@ DRIVE_EXTRAS = {
         desc='/drive/state rate (also the control-loop step rate)')),
     'enabled_on_start': (False, param_metadata('bool', read_only=True,
                                                desc='enable the drive at start-up')),
-    'allowed_commanders': ([], param_metadata(
+    'allowed_commanders': (['*'], param_metadata(
         '-', read_only=True, desc='node names obeyed on drive/command, enable and reset '
-        '(name, /ns/name or *; empty: every node); see nodes/access.py')),
+        '(name, /ns/name; *: every node); see nodes/access.py')),
     'estop_open_to_all': (True, param_metadata(
         'bool', read_only=True, desc='every node may trigger drive/estop')),
 }
@@ -126,7 +126,7 @@ class ServoDriveNode(Node):
         self.create_service(Trigger, 'drive/reset', self._on_reset)
         self._timer = self.create_timer(1.0 / self.params['publish_rate'], self._tick)
         self._closed = False
-        self.access = CommandGate(self, self.params['allowed_commanders'] or ['*'])
+        self.access = CommandGate(self, self.params['allowed_commanders'])
         watchdog = self.controller.watchdog_timeout
         self.get_logger().info(
             f'servo drive {"enabled" if self.controller.enabled else "disabled"}: '
