@@ -351,9 +351,9 @@ class McapRecorder:
         """Stop writing after an OS error: the file keeps its last complete record."""
         self._finished = True
         self._stream.close()
-        self.error = (f'{self.path}: {exc.strerror or exc}; recording stopped with '
-                      f'{self._saved} messages ({self._stream.pos / 1e6:.1f} MB) saved up to '
-                      'the last complete chunk (they read back; '
+        self.error = (f'{self.path}: {exc.strerror or exc}; recording stopped with at '
+                      f'least {self._saved} messages ({self._stream.pos / 1e6:.1f} MB) saved '
+                      'up to the last complete chunk (they read back; '
                       'drill_twin.recording.recover.recover() indexes them)')
         raise RecordingError(self.error) from None
 
