@@ -137,6 +137,8 @@ def check_no_other_drive(node: Node, wait: float = DISCOVERY_WAIT) -> None:
         node.destroy_subscription(sub)
     if not claims and not states:
         return
+    if states and len(claims) < len(found):
+        found = [f for f in found if f not in claims]  # a running drive's claim: no news
     found = ['a node the graph does not name yet' if UNKNOWN_NODE in f
              else f'a drive starting up ({f})' if f in claims else f for f in found]
     domain = node.context.get_domain_id()
