@@ -208,3 +208,16 @@ def test_the_servo_drive_executable_refuses_a_second_drive(lab):
     assert run.returncode == 2, run.stderr
     errors = [line for line in run.stderr.splitlines() if not line.startswith('[')]
     assert len(errors) == 1 and 'another drive' in errors[0] and '/servo_drive' in errors[0]
+
+
+def test_the_check_time_comes_from_the_environment(lab, monkeypatch):
+    from drill_twin.nodes.access import CHECK_ENV, check_time, claim_name, refuse_second_drive
+    lab.probe(claim_name())                         # a drive starting up before us
+    monkeypatch.setenv(CHECK_ENV, '0')
+    refuse_second_drive(lab.context).destroy_node()  # 0: no check
+    monkeypatch.setenv(CHECK_ENV, '4')
+    with pytest.raises(DomainConflict):
+        refuse_second_drive(lab.context)
+    monkeypatch.setenv(CHECK_ENV, 'soon')
+    with pytest.raises(ConfigError, match=CHECK_ENV):
+        check_time()

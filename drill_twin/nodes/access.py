@@ -15,6 +15,7 @@ as unlisted. Node names are not authenticated (no DDS security): see the README,
 """
 from __future__ import annotations
 
+import math
 import os
 import time
 from typing import Iterable
@@ -25,7 +26,7 @@ from rclpy.node import Node
 from rclpy.qos import qos_profile_sensor_data
 from sensor_msgs.msg import JointState
 
-from drill_twin.errors import DrillTwinError
+from drill_twin.errors import ConfigError, DrillTwinError
 from drill_twin.model.access import UNKNOWN_NODE, AllowList
 from drill_twin.nodes.qos import reliable
 
@@ -35,6 +36,8 @@ DRIVE_ENABLE_SERVICE = '/drive/enable'
 #: how long a start-up check watches the graph before it decides that no drive is there, s
 #: (another process appears within 0-3.0 s on one host: Fast DDS announces every 3 s)
 DISCOVERY_WAIT = 4.0
+#: environment variable overriding DISCOVERY_WAIT (s; 0: no start-up check)
+CHECK_ENV = 'DRILL_TWIN_DRIVE_CHECK'
 #: name prefix of the node a starting drive announces itself with
 CLAIM_PREFIX = 'drive_claim_'
 
@@ -148,13 +151,35 @@ def check_no_other_drive(node: Node, wait: float = DISCOVERY_WAIT) -> None:
         f'--domain-id {domain + 1 if domain < 232 else 1}, or stop the other drive')
 
 
-def refuse_second_drive(context=None, wait: float = DISCOVERY_WAIT) -> Node:
+def check_time() -> float:
+    """The start-up check's watch time, s: ``DRILL_TWIN_DRIVE_CHECK`` (0: off) or the default.
+
+    A supervisor that restarts a drive at once and knows its domain holds one drive may set
+    0 (the restart then skips the wait).
+    """
+    text = os.environ.get(CHECK_ENV, '')
+    if not text:
+        return DISCOVERY_WAIT
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not 0.0 <= value <= 60.0:
+        raise ConfigError(f'{CHECK_ENV}={text!r} is invalid: allowed [0, 60] s (0: no check)')
+    return value
+
+
+def refuse_second_drive(context=None, wait: float | None = None) -> Node:
     """:func:`check_no_other_drive` from a claim node of ``context`` (rclpy's default).
 
-    Returns the claim node: keep it until the drive exists (a drive starting meanwhile sees
-    the claim and refuses); destroyed here when the check fails.
+    ``wait`` defaults to :func:`check_time` (0: no check). Returns the claim node: keep it
+    until the drive exists (a drive starting meanwhile sees the claim and refuses);
+    destroyed here when the check fails.
     """
+    wait = check_time() if wait is None else wait
     claim = Node(claim_name(), context=context)
+    if wait <= 0.0:
+        return claim
     try:
         check_no_other_drive(claim, wait)
     except BaseException:
