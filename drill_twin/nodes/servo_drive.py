@@ -17,6 +17,9 @@ Safety behaviour, in one place:
   is the hazard), so commanders re-send their setpoint (the lab's operator at 10 Hz;
   ``ros2 topic pub`` at 1 Hz, which 3 s tolerates with two losses); 0 switches it off;
 * the e-stop latches until ``drive/reset``; reset leaves the drive disabled;
+* commands, enable and reset only from ``allowed_commanders`` (the e-stop from anyone unless
+  ``estop_open_to_all`` is false), refusals counted per sender; ``main`` refuses to start
+  beside another drive on the domain (:mod:`drill_twin.nodes.access`);
 * shutdown (SIGINT, SIGTERM, an exception escaping a callback, see
   :func:`drill_twin.nodes.runtime.run_nodes`) is a controlled stop: disable, ramp to zero
   at ``drive.max_acceleration`` while publishing the state (at most ``stop_timeout`` s, a
