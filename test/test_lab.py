@@ -72,8 +72,10 @@ def test_lab_against_a_recording(tmp_path):
     assert main(['simulate', '--duration', '4', '--speed-rpm', '50', '--out', str(sim),
                  '--no-progress']) == 0
     rec = tmp_path / 'twin.mcap'
-    assert main(['lab', '--replay', str(sim), '--record', str(rec),
-                 '--report', str(tmp_path / 'report')]) == 0
+    # the open-loop twin: its agreement with the simulated rig is what the model guarantees
+    # (the assimilating default is checked in test_twin_assimilation.py)
+    assert main(['lab', '--replay', str(sim), '--record', str(rec), '--twin-set',
+                 'estimator.enabled=false', '--report', str(tmp_path / 'report')]) == 0
     info = summary(rec)
     assert info['topics']['/rig/accel']['count'] == summary(sim)['topics']['/rig/accel'][
         'count']
