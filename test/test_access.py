@@ -203,10 +203,17 @@ def test_the_servo_drive_executable_refuses_a_second_drive(lab):
     states = []
     probe.create_subscription(JointState, 'drive/state', states.append, 10)
     assert lab.spin_until(lambda: states, 5.0)
-    run = subprocess.run([sys.executable, '-m', 'drill_twin.nodes.servo_drive'],
-                         capture_output=True, text=True, timeout=60, env=dict(os.environ))
-    assert run.returncode == 2, run.stderr
-    errors = [line for line in run.stderr.splitlines() if not line.startswith('[')]
+    run = subprocess.Popen([sys.executable, '-m', 'drill_twin.nodes.servo_drive'],
+                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                           env=dict(os.environ))
+    try:                                    # the drive here keeps publishing meanwhile
+        lab.spin_until(lambda: run.poll() is not None, 60.0)
+    finally:
+        if run.poll() is None:
+            run.kill()
+        _, err = run.communicate(timeout=10)
+    assert run.returncode == 2, err
+    errors = [line for line in err.splitlines() if not line.startswith('[')]
     assert len(errors) == 1 and 'another drive' in errors[0] and '/servo_drive' in errors[0]
 
 
