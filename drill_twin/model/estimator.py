@@ -28,6 +28,7 @@ from drill_twin.errors import ConfigError
 from drill_twin.model import _ukf_kernels as U
 from drill_twin.model.physics import N_OUT, pack_params
 from drill_twin.model.rotor import Outputs, substeps
+from drill_twin.model.sensors import reading_variance
 
 OK, GATED, PREDICT_ONLY, FAILED = U.OK, U.GATED, U.PREDICT_ONLY, U.FAILED
 #: columns of :attr:`StepResult.innovation`
@@ -132,7 +133,7 @@ class Estimator:
         self.burn_in = e.nis_window * e.divergence_windows
         self.chuck = cfg.sensors.accel_frame == 'chuck'
         s = cfg.sensors
-        self.torque_variance = s.torque_noise ** 2 + s.torque_resolution ** 2 / 12
+        self.torque_variance = reading_variance(s.torque_noise, s.torque_resolution)
         if old is not None and (len(old) != len(self.kinds) or (old != self.kinds).any()):
             self.reset(*self.drive)
 
@@ -213,7 +214,7 @@ class Estimator:
         z = np.ascontiguousarray(z, dtype=np.float64).reshape(n, 3)
         if r is None:
             s = self.cfg.sensors
-            r = np.tile([s.accel_noise ** 2 + s.accel_resolution ** 2 / 12] * 2
+            r = np.tile([reading_variance(s.accel_noise, s.accel_resolution)] * 2
                         + [self.torque_variance], (n, 1))
         r = np.ascontiguousarray(r, dtype=np.float64).reshape(n, 3)
         out = np.empty((n, N_OUT))

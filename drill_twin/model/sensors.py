@@ -23,6 +23,14 @@ def _quantise(x: np.ndarray, step: float) -> np.ndarray:
     return np.round(x / step) * step if step > 0 else x
 
 
+def reading_variance(noise_std: float, resolution: float) -> float:
+    """Variance of one reading: white noise plus uniform quantisation error (in unit^2).
+
+    Products, not powers: a huge configured noise gives inf, never an OverflowError.
+    """
+    return noise_std * noise_std + resolution * resolution / 12.0
+
+
 def true_acceleration(out: Outputs, frame: str = 'stator') -> np.ndarray:
     """Rotor-centre lateral acceleration, (n, 2) in m/s^2.
 
@@ -54,7 +62,7 @@ class Accelerometer:
     @property
     def variance(self) -> float:
         """Variance of one reading, in (m/s^2)^2 (noise plus uniform quantisation error)."""
-        return self.cfg.accel_noise ** 2 + self.cfg.accel_resolution ** 2 / 12.0
+        return reading_variance(self.cfg.accel_noise, self.cfg.accel_resolution)
 
     def sample(self, out: Outputs) -> np.ndarray:
         """Readings for every sample of ``out``: (n, 2) in m/s^2."""
@@ -74,7 +82,7 @@ class StrainGauge:
     @property
     def variance(self) -> float:
         """Variance of one reading, in (N*m)^2."""
-        return self.cfg.torque_noise ** 2 + self.cfg.torque_resolution ** 2 / 12.0
+        return reading_variance(self.cfg.torque_noise, self.cfg.torque_resolution)
 
     def sample(self, out: Outputs) -> np.ndarray:
         """Readings for every sample of ``out``: (n,) in N*m."""

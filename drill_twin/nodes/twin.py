@@ -21,7 +21,7 @@ from drill_twin.contract.stamps import set_stamp, stamp_to_ns
 from drill_twin.contract.units import NS_PER_S
 from drill_twin.model.estimator import FAILED, INNOVATION_NAMES, OK, Estimator
 from drill_twin.model.rotor import Outputs
-from drill_twin.model.sensors import true_acceleration
+from drill_twin.model.sensors import reading_variance, true_acceleration
 from drill_twin.nodes.model_node import ModelNode
 from drill_twin.nodes.messages import TopicWriter
 from drill_twin.nodes.qos import reliable, stream_qos
@@ -262,7 +262,7 @@ class TwinNode(ModelNode):
         older ones are forgotten."""
         s = self.cfg.sensors
         z = np.full((n, 3), np.nan)
-        r = np.tile([s.accel_noise ** 2 + s.accel_resolution ** 2 / 12] * 2
+        r = np.tile([reading_variance(s.accel_noise, s.accel_resolution)] * 2
                     + [self.estimator.torque_variance], (n, 1))
         for i in range(n):
             row = self._meas.pop(k_from + i, None)
