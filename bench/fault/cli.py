@@ -16,13 +16,14 @@ from fault.cases_drive import case_d, case_e
 from fault.cases_files import offline
 from fault.cases_models import case_c
 from fault.cases_recorder import case_a, case_b
+from fault.cases_restart import RESTART_NODES, case_r
 from fault.lab import LAB_NODES, PARAMS
 from fault.report import print_table
 from fault.session import FaultBench
 
 DESCRIPTION = 'Fault injection on the live lab run as separate processes.'
 #: the cases run on the live lab, in this order (b first: on a lab where nothing was killed)
-ONLINE = {'b': case_b, 'a': case_a, 'c': case_c, 'd': case_d, 'e': case_e}
+ONLINE = {'b': case_b, 'a': case_a, 'c': case_c, 'd': case_d, 'e': case_e, 'r': case_r}
 
 
 def run(bench: FaultBench) -> int:
@@ -66,7 +67,16 @@ def parse_args(argv: Optional[list[str]]) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=DESCRIPTION)
     p.add_argument('--quick', action='store_true',
                    help='shorter recordings and outages, fewer damaged files')
-    p.add_argument('--cases', default='abcdef', help='subset of abcdef (default: all)')
+    p.add_argument('--cases', default='abcdef',
+                   help='subset of abcdefr (default: abcdef; r: the restarts)')
+    p.add_argument('--restarts', type=int, default=0, metavar='N',
+                   help='case r: SIGKILL + restart each node N times (adds r to --cases; '
+                   'default 3 when r is given without it)')
+    p.add_argument('--wait-dead-server', action='store_true',
+                   help='case r: restart the drive only once its killed server left the '
+                   'graph (as a supervisor with a restart delay would)')
+    p.add_argument('--restart-nodes', default=','.join(RESTART_NODES),
+                   help='case r: comma-separated nodes (default: %(default)s)')
     p.add_argument('--domain-id', type=int, default=None,
                    help='ROS_DOMAIN_ID (default: 100 + pid %% 100)')
     p.add_argument('--params', default=str(PARAMS), help='parameter file (config/lab.yaml)')
@@ -77,8 +87,18 @@ def parse_args(argv: Optional[list[str]]) -> argparse.Namespace:
                    help='FASTDDS_BUILTIN_TRANSPORTS for every process (e.g. UDPv4; '
                    'default: as in the environment)')
     args = p.parse_args(argv)
-    if set(args.cases) - set('abcdef'):
-        p.error(f'--cases {args.cases!r}: letters of abcdef only')
+    if args.restarts < 0:
+        p.error('--restarts must be >= 0')
+    if args.restarts and 'r' not in args.cases:
+        args.cases += 'r'
+    if 'r' in args.cases and not args.restarts:
+        args.restarts = 3
+    if set(args.cases) - set('abcdefr'):
+        p.error(f'--cases {args.cases!r}: letters of abcdefr only')
+    bad = set(args.restart_nodes.split(',')) - set(RESTART_NODES)
+    if bad:
+        p.error(f'--restart-nodes: {", ".join(sorted(bad))}: expected of '
+                f'{", ".join(RESTART_NODES)}')
     if args.domain_id is not None and not 0 <= args.domain_id <= 232:
         p.error('--domain-id must be in [0, 232]')
     missing = [n for n in LAB_NODES + ('recorder', 'drill-twin')

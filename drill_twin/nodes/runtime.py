@@ -8,8 +8,12 @@ the MultiThreadedExecutor misses timer ticks (figures: ``bench/README.md``,
 from __future__ import annotations
 
 import argparse
+import os
+from pathlib import Path
 import signal
+import subprocess
 import sys
+import tempfile
 import threading
 import time
 import traceback
@@ -25,8 +29,52 @@ from rclpy.task import Future
 
 from drill_twin.errors import DrillTwinError
 
+#: Fast DDS participant profile applied unless the user names one: a participant that
+#: stops announcing (a killed process) leaves every peer's graph after 2 s instead of 20 s
+FASTDDS_PROFILE = """<?xml version="1.0" encoding="UTF-8"?>
+<profiles xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
+  <participant profile_name="drill_twin" is_default_profile="true"><rtps><builtin>
+    <discovery_config>
+      <leaseDuration><sec>2</sec></leaseDuration>
+      <leaseAnnouncement><sec>0</sec><nanosec>500000000</nanosec></leaseAnnouncement>
+    </discovery_config>
+  </builtin></rtps></participant>
+</profiles>
+"""
+PROFILE_VARS = ('FASTRTPS_DEFAULT_PROFILES_FILE', 'FASTDDS_DEFAULT_PROFILES_FILE')
 EXECUTORS = ('events', 'single', 'multi')
 DEFAULT_EXECUTOR = 'events'
+
+
+def prepare_middleware(environ=os.environ) -> None:
+    """Set up Fast DDS for nodes that crash and restart; call before ``rclpy.init``.
+
+    With Fast DDS (the default RMW): removes the shared-memory segments of dead processes
+    (``fastdds shm clean``, which keeps every segment a live process holds locked), and
+    unless the user names a profile file (FASTRTPS_/FASTDDS_DEFAULT_PROFILES_FILE), points
+    FASTRTPS_DEFAULT_PROFILES_FILE at :data:`FASTDDS_PROFILE` (2 s participant lease).
+    Set ``DRILL_TWIN_DDS_SETUP=0`` to leave the middleware as configured.
+    """
+    if environ.get('DRILL_TWIN_DDS_SETUP', '1') == '0' or \
+            environ.get('RMW_IMPLEMENTATION', 'rmw_fastrtps_cpp') != 'rmw_fastrtps_cpp':
+        return
+    tool = Path(sys.executable).parent / 'fastdds'
+    if tool.exists():
+        try:
+            subprocess.run([str(tool), 'shm', 'clean'], stdout=subprocess.DEVNULL,
+                           stderr=subprocess.DEVNULL, timeout=10, check=False)
+        except (OSError, subprocess.TimeoutExpired):
+            pass
+    if not any(environ.get(v) for v in PROFILE_VARS):
+        path = Path(tempfile.gettempdir()) / f'drill_twin_fastdds_{os.getuid()}.xml'
+        try:
+            if not path.exists() or path.read_text() != FASTDDS_PROFILE:
+                tmp = path.with_suffix(f'.{os.getpid()}')
+                tmp.write_text(FASTDDS_PROFILE)
+                tmp.replace(path)
+        except OSError:
+            return
+        environ[PROFILE_VARS[0]] = str(path)
 
 
 def make_executor(kind: str, context=None):
@@ -107,6 +155,7 @@ def run_nodes(factories: Sequence[Callable[[], Node]], args: list[str] | None = 
     parser.add_argument('--executor', choices=EXECUTORS, default=DEFAULT_EXECUTOR,
                         help='rclpy executor (default: %(default)s)')
     opts = parser.parse_args(ros_free[1:])
+    prepare_middleware()
     rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO)
     stop = threading.Event()
     abort = threading.Event()
