@@ -148,7 +148,7 @@ class _Lab:
         from rclpy.signals import SignalHandlerOptions
 
         from drill_twin.nodes.access import refuse_second_drive
-        from drill_twin.nodes.runtime import make_executor
+        from drill_twin.nodes.runtime import make_executor, prepare_middleware
         from drill_twin.resources import config_file
         if args.config is None:
             args.config = config_file('lab.yaml')
@@ -157,6 +157,7 @@ class _Lab:
         if args.config and not os.path.exists(args.config):
             raise ConfigError(f'--config {args.config!r}: no such file')
         ros_args = ['--ros-args', '--params-file', args.config] if args.config else []
+        prepare_middleware()
         self.context = rclpy.Context()
         rclpy.init(args=['drill-twin-lab'] + ros_args, context=self.context,
                    signal_handler_options=SignalHandlerOptions.NO)
