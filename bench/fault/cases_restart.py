@@ -132,7 +132,7 @@ def restart_once(bench: FaultBench, node: str, k: int
     if node == 'servo_drive' and bench.args.wait_dead_server:
         t = time.monotonic()
         wait_until(lambda: not bench.probe.enable_client.service_is_ready(), 30.0)
-        print(f'  the killed drive\'s /drive/enable left the graph after '
+        print(f'  the killed drive server /drive/enable left the graph after '
               f'{time.monotonic() - t:.2f} s')
     if node == 'recorder':
         bench.recorder_file = bench.work / f'restart_{k}.mcap'

@@ -81,7 +81,7 @@ def parse_args(argv: Optional[list[str]]) -> argparse.Namespace:
                    help='ROS_DOMAIN_ID (default: 100 + pid %% 100)')
     p.add_argument('--params', default=str(PARAMS), help='parameter file (config/lab.yaml)')
     p.add_argument('--bin-dir', default=str(Path(sys.executable).parent),
-                   help='directory of the executables (default: the interpreter\'s)')
+                   help="directory of the executables (default: the interpreter's)")
     p.add_argument('--keep', action='store_true', help='keep the work directory')
     p.add_argument('--fastdds-transports', metavar='KIND',
                    help='FASTDDS_BUILTIN_TRANSPORTS for every process (e.g. UDPv4; '
