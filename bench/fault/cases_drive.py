@@ -189,7 +189,7 @@ def case_e(bench: FaultBench) -> None:
     a_peak = max(acc) if acc else math.nan
     rate = FLOOD_N / max(1e-9, (t1 - t0) / NS)
     print(f'  flood: {FLOOD_N} commands ({invalid} invalid) in {(t1 - t0) / NS:.3f} s '
-          f'({rate:.0f}/s); the script\'s own /drive/command subscriber (depth 5000) got '
+          f"({rate:.0f}/s); the script's own /drive/command subscriber (depth 5000) got "
           f'{heard} (incl. markers)')
     print(f'  drive refusal count (log): {r0} before, {r1} after (2 NaN markers) -> '
           f'{rejected} refused in the flood')

@@ -259,11 +259,11 @@ def _run_live(args, profile) -> dict:
         recorder = lab.recorder(args)
         add_foxglove(lab, args)
         drive = lab.add_in_thread(ServoDriveNode)
-        lab.add(RigNode, common + _overrides(args.rig_set))
+        rig = lab.add(RigNode, common + _overrides(args.rig_set))
         sensors = _overrides(args.set, args.rig_set, prefix='sensors.')
         lab.add(AccelerometerNode, sensors)
         lab.add(StrainGaugeNode, sensors)
-        lab.add(TwinNode, common + _overrides(args.twin_set))
+        twin = lab.add(TwinNode, common + _overrides(args.twin_set))
         lab.add(AnalysisNode)
         monitor = lab.add(PerformanceMonitor)
         # let the recorder and every subscriber discover the publishers first
@@ -271,6 +271,8 @@ def _run_live(args, profile) -> dict:
         operator = lab.add(OperatorNode, profile=profile, duration=args.duration)
         t0 = time.monotonic()
         finished = lab.spin(lambda: operator.done or _failed(recorder), args.duration + 30.0)
+        rig.pause()         # no new block: the DAQ nodes and the analysis take the last one
+        twin.pause()
         lab.spin(lambda: _failed(recorder), 0.3)       # last messages in flight
         return {'mode': 'live', 'finished': finished and not _failed(recorder),
                 'wall_s': time.monotonic() - t0,

@@ -122,8 +122,12 @@ class ModelNode(Node):
         self.tick_period = 1.0 / self.params['tick_rate']
         #: samples per tick at real time (the catch-up and skip unit)
         self.block = max(1, math.ceil(self.rate * self.tick_period))
-        self.create_timer(self.tick_period, self.tick)
+        self._tick_timer = self.create_timer(self.tick_period, self.tick)
         self.create_timer(1.0, self._publish_performance)
+
+    def pause(self) -> None:
+        """Stop producing samples (the lab's end: consumers then take the last block)."""
+        self._tick_timer.cancel()
 
     def _check_params(self, values: Mapping[str, Any]) -> str | None:
         """Node-level rules (see the module docstring); subclasses add theirs."""
