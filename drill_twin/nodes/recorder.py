@@ -48,7 +48,7 @@ from drill_twin.recording.writer import LOSS_METADATA, McapRecorder
 from drill_twin.nodes.messages import message_class
 from drill_twin.nodes.parameters import NodeParameters
 from drill_twin.nodes.qos import offered_qos_yaml, subscription_qos
-from drill_twin.nodes.runtime import run_nodes
+from drill_twin.nodes.runtime import run_nodes, take_pending
 
 _U32_MASK = 0xFFFFFFFF
 
@@ -442,11 +442,7 @@ class RecorderNode(Node):
             subs = list(self._subs.values())
         for sub in subs:
             for _ in range(self._depth):
-                try:
-                    with sub.handle:
-                        taken = sub.handle.take_message(sub.msg_type, sub.raw)
-                except Exception:  # context already shut down
-                    break
+                taken = take_pending(sub)
                 if taken is None or self.error:
                     break
                 sub.callback(taken)

@@ -196,6 +196,20 @@ def run_nodes(factories: Sequence[Callable[[], Node]], args: list[str] | None = 
     return rc
 
 
+def take_pending(subscription):
+    """One message the subscription holds that no executor handed over yet, else None.
+
+    rclpy has no public take outside an executor; the recorder drains its queues at close
+    so nothing it received is lost. This is the one place that calls the subscription's C
+    handle (``handle.take_message``) directly.
+    """
+    try:
+        with subscription.handle:
+            return subscription.handle.take_message(subscription.msg_type, subscription.raw)
+    except Exception:  # noqa: BLE001 - the context is already shut down
+        return None
+
+
 def stop_nodes(nodes: Iterable[Node], abort: threading.Event | None = None) -> None:
     """Run each node's ``controlled_stop(abort=...)`` (if any): the drive ramps to rest.
 
