@@ -50,15 +50,16 @@ sensors:
   torque_resolution: 0.0            # torque quantisation step (0: none) [N*m] [0, inf) -- choice
 estimator:
   enabled: true                     # twin assimilates /rig/accel and /rig/torque (false: open-loop prediction from the drive) [bool] (-inf, inf) -- choice
-  accel_noise: 0.0003               # process noise: white lateral acceleration density out of contact [m/s^2/sqrt(Hz)] (0, 100] -- tuned: bench_twin_tracking
-  contact_accel_noise: 0.003        # process noise: lateral acceleration density in stator contact (penalty model, least certain) [m/s^2/sqrt(Hz)] (0, 100] -- tuned: bench_twin_tracking
-  torsion_noise: 0.1                # process noise: white torsional acceleration density [rad/s^2/sqrt(Hz)] (0, 1000] -- tuned: NIS consistency at 50 and 100 rpm
+  method: ckf                       # filter: cubature Kalman filter (2n sigma points) or extended Kalman filter (forward-difference Jacobians) [-] one of 'ckf', 'ekf' -- measured: bench_twin_tracking (the EKF diverges at the rub onset)
+  accel_noise: 1.0e-05              # process noise: white lateral acceleration density out of contact [m/s^2/sqrt(Hz)] (0, 100] -- tuned: bench_twin_tracking
+  contact_accel_noise: 3.0e-05      # process noise: lateral acceleration density in stator contact (penalty model, least certain) [m/s^2/sqrt(Hz)] (0, 100] -- tuned: bench_twin_tracking
+  torsion_noise: 0.001              # process noise: white torsional acceleration density [rad/s^2/sqrt(Hz)] (0, 1000] -- tuned: NIS consistency at 50 and 100 rpm
   unbalance_walk: 2.0e-05           # random walk of m e cos psi and m e sin psi [kg*m/sqrt(s)] [0, 1] -- choice: 1 % of m e in ~3 s
   damping_walk: 0.002               # random walk of the mud damping D [N*s/m/sqrt(s)] [0, 10] -- choice
   stiffness_walk: 0.02              # random walk of the lateral stiffness k_l [N/m/sqrt(s)] [0, 100] -- choice
   estimate_damping: true            # augment the mud damping D [bool] (-inf, inf) -- choice
   estimate_stiffness: true          # augment the stiffness k_l [bool] (-inf, inf) -- choice
-  position_std: 0.01                # initial std of x and y (prior: centred rotor) [m] (0, 1] -- choice: about the radial clearance
+  position_std: 0.004               # initial std of x and y (prior: centred rotor) [m] (0, 1] -- choice: the cubature points sqrt(n) std = 12.6 mm stay inside the 15 mm clearance
   velocity_std: 0.2                 # initial std of xdot and ydot [m/s] (0, 100] -- choice
   twist_std: 0.2                    # initial std of the twist beta - phi [rad] (0, 10] -- choice
   spin_std: 1.0                     # initial std of betadot - omega_d [rad/s] (0, 100] -- choice

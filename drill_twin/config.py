@@ -262,15 +262,19 @@ class Estimator(_Section):
     _name = 'estimator'
     enabled: bool = param_field(True, 'bool', desc='twin assimilates /rig/accel and /rig/torque '
                                 '(false: open-loop prediction from the drive)', source='choice')
-    accel_noise: float = param_field(3.0e-4, 'm/s^2/sqrt(Hz)', 0.0, 100.0, lo_open=True,
+    method: str = param_field('ckf', '-', desc='filter: cubature Kalman filter (2n sigma points) '
+                              'or extended Kalman filter (forward-difference Jacobians)',
+                              source='measured: bench_twin_tracking (the EKF diverges at the '
+                              'rub onset)', choices=('ckf', 'ekf'))
+    accel_noise: float = param_field(1.0e-5, 'm/s^2/sqrt(Hz)', 0.0, 100.0, lo_open=True,
                                      desc='process noise: white lateral acceleration density '
                                      'out of contact', source='tuned: bench_twin_tracking')
-    contact_accel_noise: float = param_field(3.0e-3, 'm/s^2/sqrt(Hz)', 0.0, 100.0,
+    contact_accel_noise: float = param_field(3.0e-5, 'm/s^2/sqrt(Hz)', 0.0, 100.0,
                                              lo_open=True,
                                              desc='process noise: lateral acceleration density '
                                              'in stator contact (penalty model, least certain)',
                                              source='tuned: bench_twin_tracking')
-    torsion_noise: float = param_field(0.1, 'rad/s^2/sqrt(Hz)', 0.0, 1000.0, lo_open=True,
+    torsion_noise: float = param_field(1.0e-3, 'rad/s^2/sqrt(Hz)', 0.0, 1000.0, lo_open=True,
                                        desc='process noise: white torsional acceleration density',
                                        source='tuned: NIS consistency at 50 and 100 rpm')
     unbalance_walk: float = param_field(2.0e-5, 'kg*m/sqrt(s)', 0.0, 1.0,
@@ -286,9 +290,10 @@ class Estimator(_Section):
                                          source='choice')
     estimate_stiffness: bool = param_field(True, 'bool', desc='augment the stiffness k_l',
                                            source='choice')
-    position_std: float = param_field(0.01, 'm', 0.0, 1.0, lo_open=True,
+    position_std: float = param_field(0.004, 'm', 0.0, 1.0, lo_open=True,
                                       desc='initial std of x and y (prior: centred rotor)',
-                                      source='choice: about the radial clearance')
+                                      source='choice: the cubature points sqrt(n) std = '
+                                      '12.6 mm stay inside the 15 mm clearance')
     velocity_std: float = param_field(0.2, 'm/s', 0.0, 100.0, lo_open=True,
                                       desc='initial std of xdot and ydot', source='choice')
     twist_std: float = param_field(0.2, 'rad', 0.0, 10.0, lo_open=True,

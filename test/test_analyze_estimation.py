@@ -138,3 +138,20 @@ def test_nis_band_is_the_chi_square_95_percent_interval():
     x = np.random.default_rng(1).chisquare(600, 40000)
     assert np.mean((x >= lo) & (x <= hi)) == pytest.approx(0.95, abs=0.005)
     assert np.mean(x < lo) == pytest.approx(0.025, abs=0.003)
+
+
+def test_a_run_without_filter_updates_reports_n_a_not_a_traceback():
+    """A short or cut recording can carry /twin/innovation with no update in the window:
+    its NIS mean and band fraction are NaN (None in summary.json); the report says n/a."""
+    from drill_twin.analysis.estimation import estimation_markdown
+    run = {'label': 'cut', 'estimation': {
+        'innovation': {'samples': 0, 'updates': 0, 'nis_mean': None, 'nis_window_samples': 200,
+                       'nis_windows': 0, 'nis_windows_in_band_fraction': float('nan'),
+                       'gated': 0, 'predict_only': 0, 'resets': 2},
+        'parameters': {}}}
+    text = '\n'.join(estimation_markdown(run))
+    assert 'NIS/dof mean n/a' in text and 'n/a of 0 windows' in text, text
+    run['estimation']['innovation'].update(nis_mean=0.98, nis_windows_in_band_fraction=0.95,
+                                           nis_windows=10, updates=2000, samples=2000)
+    text = '\n'.join(estimation_markdown(run))
+    assert 'NIS/dof mean 0.98' in text and '95 % of 10 windows' in text, text

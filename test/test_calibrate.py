@@ -10,7 +10,7 @@ from drill_twin.cli.main import main
 from drill_twin.config import Config, load_config
 from drill_twin.model.profile import SpeedProfile
 from drill_twin.recording.writer import McapRecorder
-from drill_twin.studies.calibrate import calibrate
+from drill_twin.studies.calibrate import Z95, calibrate, covariance, sandwich_covariance
 from drill_twin.studies.simulate import run_simulation
 
 INSTRUMENTS = ('/rig/accel', '/rig/torque', '/drive/state')
@@ -122,28 +122,70 @@ def test_bad_input_one_line_exit_2(dry_runup, tmp_path, capsys):
                         '--max-iterations', '1', '--out', out)
     assert code == 2 and 'did not converge' in err and err.count('error:') == 1
     assert not Path(out).exists()
+    missing = str(tmp_path / 'no_such_dir' / 'p.yaml')
+    code, _, err = _run(capsys, str(dry_runup), '--fit', 'unbalance.radius', '--out', missing)
+    assert code == 2 and 'does not exist' in err and err.count('error:') == 1
+
+
+def _ar1(rng, n: int, rho: float) -> np.ndarray:
+    """Unit-variance AR(1) noise."""
+    from scipy.signal import lfilter
+    e = rng.normal(0.0, np.sqrt(1 - rho * rho), n)
+    return lfilter([1.0], [1.0, -rho], e)
+
+
+def test_sandwich_covariance_is_the_white_one_for_white_residuals_and_widens_for_ar1():
+    """Two channels of a regression on slow columns (as the model's sensitivities are):
+    white residuals give Bartlett window ~1 and the white covariance; AR(1) residuals of
+    correlation rho give the long-run factor (1 + rho) / (1 - rho) on the variances (exact
+    for columns constant over the correlation time), which the white covariance misses."""
+    rng = np.random.default_rng(7)
+    n, rho = 20000, 0.8
+    t = np.arange(n) / n
+    cols = np.column_stack([np.ones(n), np.sin(6 * np.pi * t), np.cos(10 * np.pi * t)])
+    jac = np.vstack([cols, 0.5 * cols[:, ::-1]])      # two channels, rows channel by channel
+    for r, factor in ((rng.normal(size=2 * n), 1.0),
+                      (np.concatenate([_ar1(rng, n, rho), _ar1(rng, n, rho)]),
+                       (1 + rho) / (1 - rho))):
+        chi2 = float(r @ r) / (r.size - 3)
+        cov, lag = sandwich_covariance(jac, r, 2, chi2)
+        ratio = np.diag(cov) / np.diag(covariance(jac, chi2))
+        assert ratio == pytest.approx(np.full(3, factor), rel=0.25), (lag, ratio)
+        assert (lag <= 5) if factor == 1.0 else (lag >= 20), lag
+    # a column the residuals do not depend on is not determined
+    cov, _ = sandwich_covariance(np.column_stack([jac, np.zeros(2 * n)]), r, 2, chi2)
+    assert np.isinf(cov[3, 3]) and np.all(np.isfinite(np.diag(cov)[:3]))
 
 
 @pytest.mark.slow
-def test_intervals_cover_the_truth_over_noise_seeds(tmp_path):
-    """Dry run-up (e, k_l, c_l) and a whirl-threshold crossing (D, lambda), 3 seeds each."""
+def test_intervals_cover_the_truth_over_noise_seeds(dry_runup, tmp_path):
+    """95 % intervals over noise seeds: six 16 s dry run-ups through the resonance (e, k_l,
+    c_l; seed 0 is the module's recording) and a 90 s ramp across the whirl threshold (D,
+    lambda): 20 intervals. If they are honest, the misses are binomial(20, 0.05):
+    P(>= 4 misses) = 1.6 %, so at most 3 may miss (intervals half as wide as they should
+    be miss a third of the time and pass this with P = 7 %). Every |z| = |error| / sigma
+    < 4 (P = 6e-5 each), and the mean |z| within [0.35, 1.4] (0.80 for exact intervals; a
+    fit's keys share its noise, so wider than 20 independent values would need): neither
+    too narrow nor absurdly wide. All determined (relative std <= 5 %); the accuracy
+    targets of the 90 s recordings are bench/bench_calibrate.py's."""
     from drill_twin.recording.dataset import load_recording
+    whirl = {'unbalance.radius': 0.02, 'mud.damping': 0.08, 'mud.velocity_ratio': 0.45}
+    runs = [(dry_runup, DRY_TRUTH, {'mud.enabled': False, 'unbalance.radius': 0.01})]
+    runs += [(_record(tmp_path / f'dry{seed}.mcap', {**DRY_TRUTH, 'mud.enabled': False},
+                      16.0, (22.0, 36.0), seed, **{'sensors.rate': 500.0}), DRY_TRUTH,
+              runs[0][2]) for seed in range(1, 6)]
+    runs.append((_record(tmp_path / 'whirl.mcap', whirl, 90.0, (10.0, 100.0), 1,
+                         **{'sensors.rate': 500.0}),
+                 {k: whirl[k] for k in ('mud.damping', 'mud.velocity_ratio')},
+                 {'unbalance.radius': 0.02}))
     z = []
-    cases = [({**DRY_TRUTH, 'mud.enabled': False}, (15.0, 45.0), 25.0,
-              {'mud.enabled': False, 'unbalance.radius': 0.01}, tuple(DRY_TRUTH)),
-             ({'unbalance.radius': 0.02, 'mud.damping': 0.08, 'mud.velocity_ratio': 0.45},
-              (10.0, 100.0), 90.0, {'unbalance.radius': 0.02},
-              ('mud.damping', 'mud.velocity_ratio'))]
-    for truth, ramp, duration, prior, keys in cases:
-        for seed in (1, 2, 3):
-            path = _record(tmp_path / f'{seed}{len(z)}.mcap', truth, duration, ramp, seed,
-                           **{'sensors.rate': 500.0})
-            rec = load_recording(path, topics=INSTRUMENTS)
-            cfg = Config().replace(**{**prior, 'sensors.rate': 500.0})
-            for e in calibrate(rec, cfg, keys).estimates:
-                assert e.determined, e
-                assert e.value == pytest.approx(truth[e.key], rel=0.05), e
-                z.append((e.value - truth[e.key]) / e.std)
-    z = np.abs(np.array(z))
-    assert np.all(z < 3.5), z
-    assert np.mean(z < 1.96) >= 0.75, z
+    for path, truth, prior in runs:
+        rec = load_recording(path, topics=INSTRUMENTS)
+        cfg = Config().replace(**{**prior, 'sensors.rate': 500.0})
+        for e in calibrate(rec, cfg, tuple(truth)).estimates:
+            assert e.determined, e
+            z.append(abs(e.value - truth[e.key]) / e.std)
+    z = np.array(z)
+    assert z.size == 20
+    assert np.sum(z > Z95) <= 3 and np.all(z < 4.0), z
+    assert 0.35 <= z.mean() <= 1.4, z

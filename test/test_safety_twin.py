@@ -155,7 +155,10 @@ def test_a_stalled_executor_is_skipped_once_counted_and_the_twin_resumes_real_ti
     assert last['real_time_factor'] * elapsed == pytest.approx(
         elapsed + prev['backlog_s'] - last['backlog_s'], abs=2e-3)
     assert 0 <= prev['backlog_s'] < 0.1, prev
-    assert last['latency_worst_s'] < 0.1 and 0 <= last['backlog_s'] < 0.1
+    assert 0 <= last['backlog_s'] < 0.1, last
+    # no output waited anywhere near another skip (max_backlog = 1 s); a tighter bound is a
+    # timing assertion: one fresh-clone CI run saw a 0.24 s hiccup of the shared machine here
+    assert last['latency_worst_s'] < 0.5, last
     assert 'backlog skip' not in perf[-1].status[0].message
 
 
@@ -167,14 +170,18 @@ def test_a_shorter_stall_is_caught_up_in_bounded_blocks_without_a_gap(lab):
     assert lab.spin_until(lambda: len(truth) > 300, 5.0)
     n_blocks = len(blocks)
     time.sleep(0.6)                                       # below max_backlog = 1 s
-    lab.spin_for(1.0)
+
+    def lag_ns():
+        return rig.get_clock().now().nanoseconds - rig.model_time_ns
+    # caught up: back within 0.1 s of the clock (5 s allowed: the catch-up's pace is the
+    # machine's, ~0.15 s when quiet; a CI run saw 0.26 s still behind after 1 s)
+    assert lab.spin_until(lambda: lag_ns() < 0.1e9, 5.0), lag_ns()
+    lab.spin_for(0.2)
     assert rig.stats.skips == 0
     assert np.all(np.diff(stamps(truth)) == MS)           # everything caught up, no gap
     rows = [b.layout.dim[0].size for b in blocks[n_blocks:]]
     assert max(rows) <= CATCHUP_BLOCKS * rig.block        # bounded work per tick
     assert sum(r > rig.block + 1 for r in rows) >= 3      # so catching up took several
-    now = rig.get_clock().now().nanoseconds
-    assert now - rig.model_time_ns < 0.1e9
 
 
 # -- bad drive streams -----------------------------------------------------------------------
@@ -274,3 +281,64 @@ def test_drive_gaps_are_waited_for_then_bridged_by_holding_the_last_speed(lab):
     assert any(d.status[0].level == DiagnosticStatus.WARN
                and 'drive stale' in d.status[0].message for d in perf)
     assert values(perf[-1])['drive_stale_events'] == 1.0
+
+
+# -- bad measurement samples ------------------------------------------------------------------
+def test_bad_measurements_are_dropped_by_reason_and_good_ones_kept_with_their_values(lab):
+    """/rig/accel and /rig/torque reach the twin raw (read at their CDR offsets): NaN, a
+    foreign frame, a stamp off the 1 ms grid, a second sample of the same instant and a
+    sample the filter already passed are dropped and counted; the others keep x, y, the
+    variances per axis (covariance[0] and [4], each unless not positive) and torque.z, an
+    empty frame taken as the twin's."""
+    from geometry_msgs.msg import WrenchStamped
+    from sensor_msgs.msg import Imu
+    twin = lab.add(TwinNode)
+    probe = lab.probe()
+    accel = probe.create_publisher(Imu, 'rig/accel', 100)
+    torque = probe.create_publisher(WrenchStamped, 'rig/torque', 100)
+    lab.spin_until(lambda: accel.get_subscription_count() and torque.get_subscription_count(),
+                   5.0)
+    base = (time.time_ns() // MS + 60_000) * MS      # on the grid, 60 s ahead: never late
+    k0 = base // MS
+
+    def imu(dt_ns, x=1.5, y=-2.5, var=0.01, frame='stator', var_y=0.04):
+        m = Imu()
+        set_stamp(m.header.stamp, base + dt_ns)
+        m.header.frame_id = frame
+        m.linear_acceleration.x, m.linear_acceleration.y = x, y
+        m.linear_acceleration_covariance[0] = var
+        m.linear_acceleration_covariance[4] = var if var_y is None else var_y
+        accel.publish(m)
+
+    def wrench(dt_ns, tz=3.25):
+        m = WrenchStamped()
+        set_stamp(m.header.stamp, base + dt_ns)
+        m.header.frame_id = 'chuck'
+        m.wrench.torque.z = tz
+        torque.publish(m)
+    imu(0)
+    wrench(0)
+    imu(0, x=9.0)                          # duplicate
+    wrench(0, tz=9.0)                      # duplicate
+    imu(MS, x=math.nan)                    # nan
+    wrench(MS, tz=math.inf)                # nan
+    imu(2 * MS, frame='chuck')             # wrong_frame
+    imu(3 * MS, frame='', var=-1.0, var_y=None)  # kept; no variance
+    imu(4 * MS + 300_000)                  # off_grid (more than a quarter period)
+    imu(5 * MS - 200_000, x=0.5)           # kept, at sample 5
+    assert lab.spin_until(lambda: sum(twin.meas_dropped.values()) >= 6
+                          and len(twin._meas) >= 3, 5.0), (twin.meas_dropped, twin._meas)
+    assert twin.meas_dropped == {'nan': 2, 'duplicate': 2, 'late': 0, 'off_grid': 1,
+                                 'wrong_frame': 1}
+    rows = {k - k0: row for k, row in twin._meas.items()}
+    assert rows[0] == [1.5, -2.5, 3.25, 0.01, 0.04]
+    assert rows[3][:2] == [1.5, -2.5] and all(math.isnan(v) for v in rows[3][2:])
+    assert rows[5][0] == 0.5 and set(rows) == {0, 3, 5}
+    assert lab.spin_until(lambda: twin.model_time_ns is not None, 5.0)
+    past = twin.model_time_ns - 100 * MS - base
+    imu(past)
+    wrench(past)
+    assert lab.spin_until(lambda: twin.meas_dropped['late'] == 2, 5.0), twin.meas_dropped
+    # the filter weighs each axis by its own variance; a missing one is the configured noise
+    z, r = twin._measurements(k0, 4)
+    assert list(r[0, :2]) == [0.01, 0.04] and r[3, 0] == r[3, 1] == r[1, 0] > 0

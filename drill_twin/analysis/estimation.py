@@ -16,7 +16,6 @@ import numpy as np
 
 from drill_twin.analysis.figures import new_figure, save_png
 from drill_twin.analysis.run import RunAnalysis, Series
-from drill_twin.model.estimator import nis_band
 from drill_twin.recording.dataset import Recording
 from drill_twin.recording.reader import iter_messages
 
@@ -72,6 +71,8 @@ def innovation_stats(rec: Recording, span: tuple[float, float]) -> Optional[dict
     used = (dof > 0) & ~gated & np.isfinite(nis)
     in_band, windows = 0, 0
     idx = np.nonzero((dof > 0) & np.isfinite(nis) | gated)[0]
+    # imported here: the estimator pulls in numba (~0.5 s) for a recording without it too
+    from drill_twin.model.estimator import nis_band
     for k in range(0, idx.size - NIS_WINDOW + 1, NIS_WINDOW):
         w = idx[k:k + NIS_WINDOW]
         ok = used[w]
@@ -173,15 +174,13 @@ def estimation_summary(rec: Recording, series: dict[str, Series],
     return Estimation(stats, tracks, orbit, lines)
 
 
-def estimation_figures(out: Path, runs: Sequence[RunAnalysis]) -> dict[str, str]:
-    """``estimation.png`` (parameters over time, the estimated over the measured orbit) for
-    the runs that have an estimation; ``{}`` when none has."""
+def estimation_figure(runs: Sequence[RunAnalysis], target: Path) -> bool:
+    """Draw ``target`` (``estimation.png``: parameters over time, the estimated over the
+    measured orbit) for the runs that have an estimation; False when none has (a figure
+    of :func:`~drill_twin.analysis.figures.make_figures`)."""
     runs = [r for r in runs if getattr(r, 'estimation', None) is not None]
-    target = out / 'estimation.png'
     if not runs:
-        if target.exists():
-            target.unlink()
-        return {}
+        return False
     n_par = max(1, max(len(r.estimation.parameters) for r in runs))
     fig = new_figure(5.5 * len(runs) + 4.0, 2.0 * n_par + 1.0)
     grid = fig.add_gridspec(n_par, 2 * len(runs))
@@ -209,7 +208,12 @@ def estimation_figures(out: Path, runs: Sequence[RunAnalysis]) -> dict[str, str]
         ax.set(xlabel='x (mm)', ylabel='y (mm)', title=f'{r.label}: last {ORBIT_TAIL_S:g} s')
         ax.grid(True, lw=0.3)
     save_png(fig, target)
-    return {'estimation': target.name}
+    return True
+
+
+def _or_na(value: float | None, fmt: str) -> str:
+    """``fmt`` of a finite number, else 'n/a' (None or NaN: not enough data)."""
+    return 'n/a' if value is None or not math.isfinite(value) else fmt.format(value)
 
 
 def estimation_markdown(run: dict[str, Any]) -> list[str]:
@@ -218,10 +222,14 @@ def estimation_markdown(run: dict[str, Any]) -> list[str]:
     if not est:
         return []
     i = est['innovation']
+    # a run with too few updates has no NIS mean or band fraction (NaN -> None in JSON)
+    nis_mean = _or_na(i['nis_mean'], '{:.3g}')
+    frac = i['nis_windows_in_band_fraction']
+    in_band = _or_na(None if frac is None else 100 * frac, '{:.0f} %')
     lines = [f'### Estimation: {run["label"]}', '',
              f'- Innovations: {i["updates"]} updates of {i["samples"]} samples, NIS/dof mean '
-             f'{i["nis_mean"]:.3g} (1 when consistent); '
-             f'{100 * i["nis_windows_in_band_fraction"]:.0f} % of {i["nis_windows"]} windows '
+             f'{nis_mean} (1 when consistent); '
+             f'{in_band} of {i["nis_windows"]} windows '
              f'of {i["nis_window_samples"]} samples in the chi-square 95 % band; '
              f'{i["gated"]} gated, {i["predict_only"]} predict-only, '
              f'{i["resets"] if i["resets"] is not None else "?"} filter resets.']

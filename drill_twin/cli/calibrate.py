@@ -6,10 +6,10 @@
                          [--set KEY=VALUE ...] [--window START:END] --out PARAMS.yaml
 
 Fits the keys to /rig/accel, /rig/torque and /drive/state (nothing else is read), prints
-each estimate with its 95 % interval, the fit residual, and the keys the recording cannot
-determine (they keep their prior), and writes PARAMS.yaml: a ROS 2 parameter file for the
-twin that ``simulate --config``, ``lab --config`` and ``ros2 run drill_twin twin
---ros-args --params-file`` accept.
+each estimate with its 95 % interval (Newey-West: valid for autocorrelated residuals too),
+the fit residual, and the keys the recording cannot determine (they keep their prior),
+and writes PARAMS.yaml: a ROS 2 parameter file for the twin that ``simulate --config``,
+``lab --config`` and ``ros2 run drill_twin twin --ros-args --params-file`` accept.
 """
 from __future__ import annotations
 
@@ -69,6 +69,9 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
 
     if Path(args.out).exists() and not args.overwrite:
         raise ConfigError(f'refusing to overwrite {args.out!r} (--overwrite replaces it)')
+    if not Path(args.out).parent.is_dir():
+        raise ConfigError(f'--out {args.out!r}: directory {str(Path(args.out).parent)!r} '
+                          f'does not exist (create it first)')
     if args.max_iterations < 1:
         raise ConfigError(f'--max-iterations {args.max_iterations} must be >= 1')
     cfg = config_from_args(args)
@@ -90,7 +93,9 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
 def report_lines(result) -> list[str]:
     """The estimates, their intervals and the fit residual as printed lines."""
     lines = [f'fit window {result.window_s[0]:.2f}..{result.window_s[1]:.2f} s, '
-             f'{result.nfev} simulations, reduced chi-square {result.chi2_reduced:.3f}']
+             f'{result.nfev} simulations, reduced chi-square {result.chi2_reduced:.3f}',
+             f'intervals: Newey-West sandwich, Bartlett window {result.bartlett_lag} samples '
+             f'(1: white residuals; longer: autocorrelated, the intervals widened for it)']
     lines += [f'note: {n}' for n in result.notes]
     lines.append(f'{"parameter":<26} {"prior":>11} {"estimate":>11} {"95 % interval":>25}')
     for e in result.estimates:
@@ -115,7 +120,8 @@ def params_yaml(result, source: str) -> str:
     values = {k: v for k, v in result.config.to_dict().items()
               if k in fitted or v != defaults[k]}
     head = [f'# drill-twin calibrate {source}: window {result.window_s[0]:.2f}..'
-            f'{result.window_s[1]:.2f} s, reduced chi-square {result.chi2_reduced:.3f}']
+            f'{result.window_s[1]:.2f} s, reduced chi-square {result.chi2_reduced:.3f}, '
+            f'Bartlett window {result.bartlett_lag} samples']
     for e in result.estimates:
         lo, hi = e.interval
         head.append(f'#   {e.key}: {e.value:.6g} (95 % [{lo:.6g}, {hi:.6g}])' if e.determined

@@ -1,4 +1,7 @@
-"""The twin's estimator: a cubature Kalman filter on the model, fed by the rig's instruments.
+"""The twin's estimator: a Kalman filter on the model, fed by the rig's instruments.
+
+Cubature (``estimator.method: ckf``, the default) or extended (``ekf``): same model, same
+update, same gating and divergence handling (docs/design.md, "Estimation", says why ckf).
 
 State, measurement models, noise, gating and divergence handling: docs/design.md,
 "Estimation". Inputs per sample: the drive speed (prescribed drive, as the open-loop twin),
@@ -75,8 +78,8 @@ def nis_band(dof: int, probability: float = 0.95) -> tuple[float, float]:
 
 
 class Estimator:
-    """Cubature Kalman filter on [x, y, beta, xdot, ydot, betadot, m e cos psi, m e sin psi,
-    D, k_l] (the last two as ``estimator.estimate_*`` say).
+    """Cubature (or extended) Kalman filter on [x, y, beta, xdot, ydot, betadot,
+    m e cos psi, m e sin psi, D, k_l] (the last two as ``estimator.estimate_*`` say).
 
     Parameters
     ----------
@@ -102,6 +105,9 @@ class Estimator:
         self.cfg = cfg
         e = cfg.estimator
         self.params = pack_params(cfg, prescribed=True)
+        block = U.ekf_block if e.method == 'ekf' else U.ukf_block
+        warm = block is not getattr(self, 'block', None)
+        self.block = block
         self.nsub, self.h = substeps(1.0 / self.sample_rate, cfg.solver.dt)
         kinds = [U.KIND_D] if e.estimate_damping else []
         kinds += [U.KIND_KL] if e.estimate_stiffness else []
@@ -136,6 +142,22 @@ class Estimator:
         self.torque_variance = reading_variance(s.torque_noise, s.torque_resolution)
         if old is not None and (len(old) != len(self.kinds) or (old != self.kinds).any()):
             self.reset(*self.drive)
+        if warm:
+            self._warm()
+
+    def _warm(self) -> None:
+        """Compile (or load from the numba cache) the filter's kernels now, on a scratch
+        copy of the prior, so that the first measurement does not wait for it: a cold
+        compile takes ~20 s, and a twin that compiles inside a replay or a live run falls
+        that far behind (its backlog skipped, its process stalled under the GIL)."""
+        n = len(self.prior_std)
+        mean, cov = np.zeros(n), np.eye(n) * 1e-6
+        mean[6:] = self.prior_mean[6:]
+        out, innov = np.empty((2, N_OUT)), np.empty((2, len(INNOVATION_NAMES)))
+        self.block(mean, cov, self.q, self.params, self.kinds, self.prior_var,
+                   np.zeros(2), np.zeros(2), np.zeros((2, 3)), np.ones((2, 3)), math.inf,
+                   self.chuck, self.cfg.sensors.accel_bias, self.h, self.nsub, out, innov,
+                   np.empty(2, dtype=np.int64))
 
     def reset(self, angle: float, omega: float, reason: str = '', *,
               keep_parameters: bool = False) -> None:
@@ -226,10 +248,10 @@ class Estimator:
         gate = e.gate if self._since_reset >= self.burn_in else math.inf
         self._since_reset += n
         while k < n:
-            k += U.ukf_block(self.mean, self.cov, self.q, self.params, self.kinds,
-                             self.prior_var, self.drive, omega[k:], z[k:], r[k:], gate,
-                             self.chuck, self.cfg.sensors.accel_bias, self.h, self.nsub,
-                             out[k:], innov[k:], status[k:])
+            k += self.block(self.mean, self.cov, self.q, self.params, self.kinds,
+                            self.prior_var, self.drive, omega[k:], z[k:], r[k:], gate,
+                            self.chuck, self.cfg.sensors.accel_bias, self.h, self.nsub,
+                            out[k:], innov[k:], status[k:])
             if k == n:
                 break
             # the filter failed at sample k: reset there and retry it once, else skip it

@@ -17,7 +17,7 @@ from sensor_msgs.msg import Imu
 
 from drill_twin.config import param_metadata
 from drill_twin.contract.messages import model_block, model_columns
-from drill_twin.contract.stamps import set_stamp, stamp_to_ns
+from drill_twin.contract.stamps import set_stamp
 from drill_twin.contract.units import NS_PER_S
 from drill_twin.model.estimator import FAILED, INNOVATION_NAMES, OK, Estimator
 from drill_twin.model.rotor import Outputs
@@ -25,6 +25,7 @@ from drill_twin.model.sensors import reading_variance, true_acceleration
 from drill_twin.nodes.model_node import ModelNode
 from drill_twin.nodes.messages import TopicWriter
 from drill_twin.nodes.qos import reliable, stream_qos
+from drill_twin.nodes.raw import imu_accel, wrench_torque_z
 from drill_twin.nodes.runtime import run_nodes
 
 #: twin topics written from the model outputs (``Column.source`` in the contract)
@@ -131,13 +132,17 @@ class TwinNode(ModelNode):
         self._innov = np.empty((0, len(INNOVATION_NAMES)))
         self._meas: dict[int, list[float]] = {}
         self._meas_latest = [None, None]        # (index, arrival ns) per stream
+        self._tick_ns = self._created_ns        # node time of the latest tick
+        #: the sample period in ns if it is whole (the fast path of _measurement_index)
+        self._period_ns = int(self._period) if self._period.denominator == 1 else 0
         self.meas_dropped = dict.fromkeys(MEASUREMENT_DROPS, 0)
         self._filter_s = 0.0
         self._window_resets = 0
         self._nis = [0.0, 0.0]                 # NIS and dof sums of the window
         self._filtered_k = 0                   # epoch index the filter state belongs to
-        self.create_subscription(Imu, 'rig/accel', self._on_accel, qos)
-        self.create_subscription(WrenchStamped, 'rig/torque', self._on_torque, qos)
+        self._accel_frame = self.cfg.sensors.accel_frame.encode()
+        self.create_subscription(Imu, 'rig/accel', self._on_accel, qos, raw=True)
+        self.create_subscription(WrenchStamped, 'rig/torque', self._on_torque, qos, raw=True)
         self.create_timer(1.0, self._publish_parameters)
         self._set_decimation()
         self.published = 0
@@ -160,6 +165,11 @@ class TwinNode(ModelNode):
         reason = super()._check_params(values)
         if reason:
             return reason
+        if values['estimator.enabled'] and not values['unbalance.mass'] > 0.0:
+            # the filter estimates m*e with m fixed (its states divide by m)
+            return (f"unbalance.mass = {values['unbalance.mass']!r} is out of range while "
+                    'estimator.enabled is true: allowed range (0, inf) kg (the filter '
+                    'estimates m*e with m fixed; set estimator.enabled false first)')
         return decimation_problem(values['publish_rate'], values['sensors.rate'])
 
     def _set_decimation(self) -> None:
@@ -169,6 +179,7 @@ class TwinNode(ModelNode):
     def _on_params(self, changed: dict[str, Any]) -> None:
         was = self.assimilating
         super()._on_params(changed)
+        self._accel_frame = self.cfg.sensors.accel_frame.encode()
         self.estimator.configure(self.cfg)
         if self.assimilating != was:
             self._started = False  # restart in the new mode at the drive state
@@ -178,14 +189,26 @@ class TwinNode(ModelNode):
             self._set_decimation()
 
     # -- measurements
-    def _measurement_index(self, stamp: Any, stream: int) -> int | None:
-        t_ns = stamp_to_ns(stamp)
-        k = self.sample_index(t_ns + int(self._period / 2))
-        if abs(t_ns - self.sample_time(k)) > self._period / 4:
+    def tick(self) -> None:
+        # the measurements that arrive until the next tick take this as their arrival time
+        # (a lower bound: the timeout may end up to one tick early) -- a clock read per
+        # message cost more than the rest of the callback
+        self._tick_ns = self.get_clock().now().nanoseconds
+        super().tick()
+
+    def _measurement_index(self, t_ns: int, stream: int) -> int | None:
+        p = self._period_ns
+        if p:            # a whole number of ns (1 kHz): integer arithmetic, as exact
+            k = (t_ns + p // 2) // p
+            off = 4 * abs(t_ns - k * p) > p
+        else:
+            k = self.sample_index(t_ns + int(self._period / 2))
+            off = abs(t_ns - self.sample_time(k)) > self._period / 4
+        if off:
             return self._drop_measurement('off_grid')
         latest = self._meas_latest[stream]
         if latest is None or k > latest[0]:  # before the late check: the horizon waits
-            self._meas_latest[stream] = (k, self.get_clock().now().nanoseconds)
+            self._meas_latest[stream] = (k, self._tick_ns)
         if self._started and k <= self._k:
             return self._drop_measurement('late')
         return k
@@ -197,40 +220,50 @@ class TwinNode(ModelNode):
             throttle_duration_sec=5.0)
         return None
 
-    def _store(self, k: int, values: dict[int, float]) -> None:
-        row = self._meas.setdefault(k, [math.nan] * 4)
-        if any(not math.isnan(row[i]) for i in values if i < 3):
-            self._drop_measurement('duplicate')
-            return
-        for i, v in values.items():
-            row[i] = v
+    def _row(self, k: int, column: int) -> list[float] | None:
+        """The measurement row of sample ``k``; None (counted) if ``column`` is filled."""
+        row = self._meas.get(k)
+        if row is None:
+            row = self._meas[k] = [math.nan] * 5    # ax, ay, torque, var x, var y
+        elif not math.isnan(row[column]):
+            return self._drop_measurement('duplicate')
+        return row
 
-    def _on_accel(self, msg: Imu) -> None:
+    # The two 1 kHz measurement streams are taken raw and read at their CDR offsets
+    # (drill_twin.nodes.raw: a deserialised Imu costs more than the rest of the callback).
+    def _on_accel(self, data: bytes) -> None:
         if not self.assimilating:
             return
-        a = msg.linear_acceleration
-        if not (math.isfinite(a.x) and math.isfinite(a.y)):
-            self._drop_measurement('nan')
-            return
-        if msg.header.frame_id and msg.header.frame_id != self.cfg.sensors.accel_frame:
-            self._drop_measurement('wrong_frame')
-            return
-        k = self._measurement_index(msg.header.stamp, 0)
+        fields = imu_accel(data)
+        if fields is None:
+            return self._drop_measurement('nan')      # too short to hold the fields
+        t_ns, frame, ax, ay, var_x, var_y = fields
+        if not (math.isfinite(ax) and math.isfinite(ay)):
+            return self._drop_measurement('nan')
+        if frame and frame != self._accel_frame:
+            return self._drop_measurement('wrong_frame')
+        k = self._measurement_index(t_ns, 0)
         if k is not None:
-            var = float(msg.linear_acceleration_covariance[0])
-            self._store(k, {0: a.x, 1: a.y, 3: var if var > 0 and math.isfinite(var)
-                            else math.nan})
+            row = self._row(k, 0)
+            if row is not None:
+                row[0], row[1] = ax, ay
+                row[3] = var_x if var_x > 0 and math.isfinite(var_x) else math.nan
+                row[4] = var_y if var_y > 0 and math.isfinite(var_y) else math.nan
 
-    def _on_torque(self, msg: WrenchStamped) -> None:
+    def _on_torque(self, data: bytes) -> None:
         if not self.assimilating:
             return
-        tz = msg.wrench.torque.z
+        fields = wrench_torque_z(data)
+        if fields is None:
+            return self._drop_measurement('nan')
+        t_ns, tz = fields
         if not math.isfinite(tz):
-            self._drop_measurement('nan')
-            return
-        k = self._measurement_index(msg.header.stamp, 1)
+            return self._drop_measurement('nan')
+        k = self._measurement_index(t_ns, 1)
         if k is not None:
-            self._store(k, {2: tz})
+            row = self._row(k, 2)
+            if row is not None:
+                row[2] = tz
 
     def limit_horizon(self, k_horizon: int, now_ns: int) -> int:
         """Wait (up to ``estimator.measurement_timeout``) for the measurement streams."""
@@ -268,8 +301,9 @@ class TwinNode(ModelNode):
             row = self._meas.pop(k_from + i, None)
             if row is not None:
                 z[i] = row[:3]
-                if not math.isnan(row[3]):
-                    r[i, :2] = row[3]
+                for axis in (0, 1):              # the reading's own variance per axis
+                    if not math.isnan(row[3 + axis]):
+                        r[i, axis] = row[3 + axis]
         for old in [i for i in self._meas if i < k_from + n]:
             del self._meas[old]
         return z, r

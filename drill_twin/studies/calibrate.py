@@ -4,9 +4,14 @@ Output-error least squares through the compiled model in prescribed-drive mode (
 the measured ``/drive/state`` speed): the residuals are the measured minus the simulated
 accelerometer (in its frame) and torque, each divided by its noise std, over a
 contact-free window. The unbalance phase and the initial state are nuisance parameters;
-the sensor offsets are projected out. Intervals come from the Jacobian at the optimum;
-a parameter whose relative std or correlation says the recording cannot determine it
-is flagged and keeps its prior (docs/design.md, "Calibration").
+the sensor offsets are projected out. Intervals come from a Newey-West sandwich at the
+optimum (Jacobian and residuals: honest when the residuals are autocorrelated, e.g.
+anti-aliased DAQ noise or model mismatch, and the classic Jacobian covariance when they
+are white); a parameter whose relative std or correlation says the recording cannot
+determine it is flagged and keeps its prior (docs/design.md, "Calibration").
+
+Size: the fit, its window continuation and its covariance are one estimator; split, each
+part would need the others' private state.
 """
 from __future__ import annotations
 
@@ -58,6 +63,7 @@ class Estimate:
     std: float
     determined: bool = True
     reason: str = ''
+    std_white: float = math.nan   # the std if the residuals were white (s^2 (J^T J)^-1)
 
     @property
     def interval(self) -> tuple[float, float]:
@@ -79,6 +85,7 @@ class Calibration:
     nfev: int
     phase_rad: float                   # unbalance angle relative to the drive's zero
     phase_std_rad: float
+    bartlett_lag: int                  # Bartlett window of the sandwich covariance, samples
     notes: list[str] = field(default_factory=list)
 
 
@@ -315,16 +322,66 @@ class Problem:
         return {ch: float(np.mean(y[1:] - sim[ch])) for ch, y in self.meas.channels.items()}
 
 
-def covariance(jac: np.ndarray, chi2_reduced: float) -> np.ndarray:
-    """sigma^2 (J^T J)^-1 through the SVD; a parameter with a component along a singular
-    direction gets an infinite variance (it is not determined)."""
+def _pseudo_inverse(jac: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(J^T J)^-1 through the SVD and the mask of the columns along a singular direction
+    of J (their variance is infinite: not determined)."""
     _, sv, vt = np.linalg.svd(jac, full_matrices=False)
     ok = sv > (sv[0] * 1e-10 if sv.size else 0.0)
-    cov = (vt[ok].T / sv[ok] ** 2) @ vt[ok]
+    inv = (vt[ok].T / sv[ok] ** 2) @ vt[ok]
     blind = np.sum(vt[~ok] ** 2, axis=0) > 1e-12
+    inv[blind, :] = inv[:, blind] = 0.0
+    return inv, blind
+
+
+def covariance(jac: np.ndarray, chi2_reduced: float) -> np.ndarray:
+    """s^2 (J^T J)^-1 with s^2 = the reduced chi-square (at least 1): the covariance if the
+    residuals were white; a column along a singular direction gets an infinite variance."""
+    inv, blind = _pseudo_inverse(jac)
+    inv[blind, blind] = np.inf
+    return inv * max(chi2_reduced, 1.0)
+
+
+def bartlett_lag(scores: np.ndarray) -> int:
+    """Bartlett window length (samples) for the long-run covariance of ``scores`` (n x p):
+    Andrews' (1991) AR(1) plug-in, 1.1447 (alpha n)^(1/3), over the standardised columns
+    (1 for white scores; rho clipped at +-0.97; at most n / 10)."""
+    n = scores.shape[0]
+    g = scores / np.maximum(scores.std(axis=0), 1e-300)
+    a, b = g[:-1], g[1:]
+    rho = np.clip(np.sum(a * b, axis=0) / np.maximum(np.sum(a * a, axis=0), 1e-300),
+                  -0.97, 0.97)
+    s2 = np.mean((b - rho * a) ** 2, axis=0)
+    num = np.sum(4 * rho ** 2 * s2 ** 2 / ((1 - rho) ** 6 * (1 + rho) ** 2))
+    den = np.sum(s2 ** 2 / (1 - rho) ** 4)
+    alpha = num / den if den > 0 else 0.0
+    return int(min(max(1, math.ceil(1.1447 * (alpha * n) ** (1 / 3))), max(1, n // 10)))
+
+
+def sandwich_covariance(jac: np.ndarray, r: np.ndarray, n_channels: int,
+                        chi2_reduced: float) -> tuple[np.ndarray, int]:
+    """Newey-West covariance (J^T J)^-1 S (J^T J)^-1 and its Bartlett window (samples).
+
+    ``jac`` and ``r`` stack ``n_channels`` channels of one sample grid (rows channel by
+    channel, as :meth:`Problem.residuals`). S is the long-run covariance of the per-sample
+    scores g_t = sum over channels of J_t^T r_t (channels sampled together may correlate)
+    with Bartlett weights 1 - |l| / L, computed as overlapping batch means (the window
+    sums W_t of L consecutive scores: S = sum W_t W_t^T / L); L from :func:`bartlett_lag`.
+    White residuals give L = 1 and S = sum r_t^2 J_t J_t^T, i.e. s^2 J^T J; correlated
+    ones widen the intervals by what the correlation costs. The residual variance is not
+    taken below the measured noise (S scaled up by 1 / chi2 when chi2 < 1, as the
+    classic covariance's s^2 >= 1).
+    """
+    inv, blind = _pseudo_inverse(jac)
+    n, p = r.size // n_channels, jac.shape[1]
+    g = np.einsum('cnp,cn->np', jac.reshape(n_channels, n, p), r.reshape(n_channels, n))
+    lag = bartlett_lag(g)
+    cum = np.vstack([np.zeros((1, p)), np.cumsum(g, axis=0)])
+    w = cum[lag:] - cum[:-lag]
+    s = (w.T @ w) / lag * (n / (n - lag + 1)) / min(chi2_reduced, 1.0)
+    cov = inv @ s @ inv
     cov[blind, :] = cov[:, blind] = 0.0
     cov[blind, blind] = np.inf
-    return cov * max(chi2_reduced, 1.0)
+    return cov, lag
 
 
 def _check_keys(cfg: Config, keys: tuple[str, ...]) -> None:
@@ -414,8 +471,11 @@ def calibrate(rec: Recording, cfg: Config, keys: tuple[str, ...], *,
     r = prob.residuals(u)
     dof = max(1, r.size - u.size)
     chi2 = float(r @ r) / dof
-    cov = covariance(res.jac, chi2)
+    cov, lag = sandwich_covariance(res.jac, r, len(meas.channels), chi2)
     estimates = _estimates(prob, u, cov, keys)
+    white = np.diag(covariance(res.jac, chi2))
+    for i, e in enumerate(estimates):
+        e.std_white = e.value * math.sqrt(white[i])
     sim = prob.simulate(u)
     offsets = prob.offsets(u)
     rms = {ch: float(np.sqrt(np.mean((y[1:] - sim[ch] - offsets[ch]) ** 2)))
@@ -426,7 +486,7 @@ def calibrate(rec: Recording, cfg: Config, keys: tuple[str, ...], *,
                                                          + meas.duration_s),
                        rms, dict(prob.noise), chi2, prob.n_eval,
                        float(math.remainder(u[k], 2 * math.pi)),
-                       float(math.sqrt(cov[k, k])), notes)
+                       float(math.sqrt(cov[k, k])), lag, notes)
 
 
 def _fit(prob: Problem, u0: np.ndarray, max_nfev: int, done: list[int],
