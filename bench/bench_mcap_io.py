@@ -1,8 +1,13 @@
 """McapRecorder.write (dict -> CDR) vs write_raw (pre-serialised CDR), messages/s.
 
 JointState and Imu, medians of 5 interleaved runs of N messages each to a fresh zstd,
-indexed file, the ratio raw/dict, and a bare ``mcap`` Writer loop on the same bytes as
-the baseline. Run: ``python bench/bench_mcap_io.py [N]``. Figures: ``bench/README.md``.
+indexed file: ``write`` and ``write_raw`` with the default ``direct`` engine (records
+packed into the chunk buffer), ``write_raw`` with the ``mcap`` engine (through
+``mcap.writer.Writer``), the ratio direct/mcap, and a bare ``mcap`` Writer loop on the
+same bytes as the library's floor; rates are messages per CPU-second of the writing
+thread (``time.thread_time``: less sensitive to a shared, loaded machine than wall
+time). Run: ``python bench/bench_mcap_io.py [N]``.
+Figures: ``bench/README.md``.
 """
 from __future__ import annotations
 
@@ -40,21 +45,21 @@ def imu(i: int) -> dict:
             'linear_acceleration_covariance': [1e-4, 0, 0, 0, 1e-4, 0, 0, 0, 1e9]}
 
 
-def run(path: str, type_name: str, items: list, raw: bool) -> float:
+def run(path: str, type_name: str, items: list, raw: bool, engine: str = 'direct') -> float:
     """Write ``items`` once; return messages/s."""
-    t_start = time.perf_counter()
-    with McapRecorder(path, overwrite=True) as rec:
+    t_start = time.thread_time()
+    with McapRecorder(path, overwrite=True, engine=engine) as rec:
         rec.add_channel('/bench', type_name)
         put = rec.write_raw if raw else rec.write
         for i, item in enumerate(items):
             t = T0 + i * 1_000_000
             put('/bench', item, t, t)
-    return len(items) / (time.perf_counter() - t_start)
+    return len(items) / (time.thread_time() - t_start)
 
 
 def run_bare(path: str, type_name: str, blobs: list) -> float:
     """Baseline: the mcap Writer alone, same bytes, chunk size and compression."""
-    t_start = time.perf_counter()
+    t_start = time.thread_time()
     with open(path, 'wb') as f:
         writer = Writer(f)
         writer.start(profile='ros2')
@@ -65,7 +70,7 @@ def run_bare(path: str, type_name: str, blobs: list) -> float:
             t = T0 + i * 1_000_000
             writer.add_message(channel, t, blob, t)
         writer.finish()
-    return len(blobs) / (time.perf_counter() - t_start)
+    return len(blobs) / (time.thread_time() - t_start)
 
 
 def main() -> None:
@@ -76,7 +81,7 @@ def main() -> None:
     n = ap.parse_args().n
     print(f'{n} messages per run, median of {RUNS} runs')
     print(f'{"type":<28} {"write msg/s":>12} {"write_raw msg/s":>16} {"raw/dict":>9} '
-          f'{"bare mcap msg/s":>16}')
+          f'{"raw, mcap engine":>17} {"direct/mcap":>12} {"bare mcap msg/s":>16}')
     with tempfile.TemporaryDirectory() as tmp:
         path = os.path.join(tmp, 'bench.mcap')
         for type_name, make in (('sensor_msgs/msg/JointState', joint_state),
@@ -84,13 +89,15 @@ def main() -> None:
             dicts = [make(i) for i in range(n)]
             encode = cdr.encoder(type_name)
             blobs = [encode(d) for d in dicts]
-            rates = {'dict': [], 'raw': [], 'bare': []}
+            rates = {'dict': [], 'raw': [], 'mcap': [], 'bare': []}
             for _ in range(RUNS):  # interleaved, so drift affects all alike
                 rates['dict'].append(run(path, type_name, dicts, raw=False))
                 rates['raw'].append(run(path, type_name, blobs, raw=True))
+                rates['mcap'].append(run(path, type_name, blobs, raw=True, engine='mcap'))
                 rates['bare'].append(run_bare(path, type_name, blobs))
-            w, r, b = (statistics.median(rates[k]) for k in ('dict', 'raw', 'bare'))
-            print(f'{type_name:<28} {w:>12,.0f} {r:>16,.0f} {r / w:>9.2f} {b:>16,.0f}')
+            w, r, m, b = (statistics.median(rates[k]) for k in ('dict', 'raw', 'mcap', 'bare'))
+            print(f'{type_name:<28} {w:>12,.0f} {r:>16,.0f} {r / w:>9.2f} {m:>17,.0f} '
+                  f'{r / m:>12.2f} {b:>16,.0f}')
 
 
 if __name__ == '__main__':

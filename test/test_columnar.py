@@ -9,18 +9,16 @@ from __future__ import annotations
 
 from pathlib import Path
 import struct
-import warnings
 
 import numpy as np
 import pytest
 from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.typesys import Stores, get_typestore
 
-from drill_twin.cli.main import main
+from conftest import load_quietly, simulated_recording
 from drill_twin.contract import CONTRACT, TOPICS
 from drill_twin.contract.messages import message_dict
 from drill_twin.recording import columnar
-from drill_twin.recording.dataset import DatasetWarning, load_recording
 from drill_twin.recording.reader import Source
 from drill_twin.recording.writer import McapRecorder
 
@@ -29,16 +27,7 @@ T0 = 1_700_000_000_000_000_000  # ns
 
 @pytest.fixture(scope='module')
 def sim(tmp_path_factory) -> Path:
-    path = tmp_path_factory.mktemp('col') / 'sim.mcap'
-    assert main(['simulate', '--duration', '4', '--speed-rpm', '60', '--out', str(path),
-                 '--no-progress']) == 0
-    return path
-
-
-def _load(*args, **kwargs):
-    with warnings.catch_warnings():
-        warnings.simplefilter('ignore', DatasetWarning)
-        return load_recording(*args, **kwargs)
+    return simulated_recording(tmp_path_factory, 'col', 4, 60)
 
 
 def _assert_same(a, b) -> None:
@@ -88,7 +77,54 @@ def test_broken_framing_is_an_error():
 
 
 def test_every_contract_type_equals_the_decoder(sim):
-    _assert_same(_load(sim), _load(sim, fast=False))
+    _assert_same(load_quietly(sim), load_quietly(sim, fast=False))
+
+
+def _count_scans(monkeypatch) -> list[int]:
+    scanned: list[int] = []
+    real = columnar.Chunk
+
+    def spy(data):
+        scanned.append(len(data))
+        return real(data)
+    monkeypatch.setattr(columnar, 'Chunk', spy)
+    return scanned
+
+
+def test_records_come_from_the_message_indexes_when_they_chain(sim, monkeypatch):
+    """Our files' message indexes locate every record: no chunk is scanned."""
+    scanned = _count_scans(monkeypatch)
+    fast = load_quietly(sim)
+    assert scanned == [] and len(fast['/rig/accel']) > 1000
+    _assert_same(fast, load_quietly(sim, fast=False))
+
+
+@pytest.mark.parametrize('lie', ['drop', 'repeat', 'shift', 'swap channels'])
+def test_a_message_index_that_does_not_chain_is_not_trusted(sim, monkeypatch, lie):
+    """Index offsets that miss, repeat or move a record, or name the wrong channel: the
+    chunk is scanned (or the record's own channel is used), and the result is the same."""
+    real = columnar._index_offsets
+
+    def lying(fd, index):
+        out = real(fd, index)
+        cids = sorted(out)
+        a = out[cids[-1]].copy()
+        if lie == 'drop':
+            a = a[1:]
+        elif lie == 'repeat':
+            a = np.r_[a[:1], a]
+        elif lie == 'shift':
+            a[len(a) // 2] += 1
+        else:
+            out[cids[-1]], out[cids[-2]] = out[cids[-2]], a
+            return out
+        out[cids[-1]] = a
+        return out
+    monkeypatch.setattr(columnar, '_index_offsets', lying)
+    scanned = _count_scans(monkeypatch)
+    fast = load_quietly(sim)
+    assert (scanned == []) == (lie == 'swap channels')
+    _assert_same(fast, load_quietly(sim, fast=False))
 
 
 def _extras_recording(path: Path) -> list[str]:
@@ -124,7 +160,7 @@ def _extras_recording(path: Path) -> list[str]:
 def test_other_types_and_layout_changes_equal_the_decoder(tmp_path):
     path = tmp_path / 'extras.mcap'
     topics = _extras_recording(path)
-    fast, slow = _load(path, topics=topics), _load(path, topics=topics, fast=False)
+    fast, slow = load_quietly(path, topics=topics), load_quietly(path, topics=topics, fast=False)
     _assert_same(fast, slow)
     assert fast['/extra/vector']['y'][-1] == -299.0
     assert fast['/rig/truth']['extra_joint.effort'][-1] == 7.0
@@ -152,19 +188,19 @@ def test_a_bag_written_by_rosbags_equals_the_decoder(tmp_path):
             if k % 100 == 0:
                 writer.write(command, ts, store.serialize_cdr(Float64(k / 100),
                                                               Float64.__msgtype__))
-    fast, slow = _load(bag), _load(bag, fast=False)
+    fast, slow = load_quietly(bag), load_quietly(bag, fast=False)
     _assert_same(fast, slow)
     assert len(fast['/rig/accel']) == 500 and len(fast['/drive/command']) == 5
 
 
 def _count_chunks(monkeypatch) -> list[int]:
     seen: list[int] = []
-    real = columnar._decompress
+    real = columnar._record
 
     def spy(fd, offset, length):
         seen.append(offset)
         return real(fd, offset, length)
-    monkeypatch.setattr(columnar, '_decompress', spy)
+    monkeypatch.setattr(columnar, '_record', spy)
     return seen
 
 
@@ -176,11 +212,11 @@ def test_a_window_reads_only_the_chunks_it_overlaps(tmp_path, monkeypatch):
     src.close()
     assert len(chunks) > 20
     seen = _count_chunks(monkeypatch)
-    fast = _load(path, 0.1, 0.15, topics=['/extra/value'])
+    fast = load_quietly(path, 0.1, 0.15, topics=['/extra/value'])
     want = [i.chunk_start_offset for i in chunks
             if i.message_end_time >= T0 + 0.1e9 and i.message_start_time < T0 + 0.15e9]
     assert sorted(seen) == sorted(want) and len(seen) < len(chunks) / 4
-    _assert_same(fast, _load(path, 0.1, 0.15, topics=['/extra/value'], fast=False))
+    _assert_same(fast, load_quietly(path, 0.1, 0.15, topics=['/extra/value'], fast=False))
 
 
 def test_topic_selection_reads_only_the_chunks_holding_it(sim, tmp_path, monkeypatch):
@@ -195,7 +231,7 @@ def test_topic_selection_reads_only_the_chunks_holding_it(sim, tmp_path, monkeyp
                 rec.write('/drive/command', {'data': float(k)}, T0 + k * 1_000_000)
                 rec.flush()
     seen = _count_chunks(monkeypatch)
-    fast = _load(path, topics=['/drive/command'])
+    fast = load_quietly(path, topics=['/drive/command'])
     assert len(seen) == 4 and len(fast['/drive/command']) == 4
-    _assert_same(fast, _load(path, topics=['/drive/command'], fast=False))
+    _assert_same(fast, load_quietly(path, topics=['/drive/command'], fast=False))
     assert set(TOPICS) >= {'/drive/command'}

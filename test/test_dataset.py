@@ -7,12 +7,11 @@ have (gaps, jitter, unset stamps, reordered joints, a different stamp clock, dup
 from __future__ import annotations
 
 from pathlib import Path
-import warnings
 
 import numpy as np
 import pytest
 
-from drill_twin.cli.main import main
+from conftest import load_quietly, simulated_recording
 from drill_twin.recording.dataset import DatasetWarning, load_recording
 from drill_twin.errors import AnalysisError, RecordingError
 from drill_twin.recording.format import RecordingWarning
@@ -35,20 +34,11 @@ def rotor_joint_state(ts, *values):
 
 @pytest.fixture(scope='module')
 def sim(tmp_path_factory) -> Path:
-    path = tmp_path_factory.mktemp('ds') / 'sim.mcap'
-    assert main(['simulate', '--duration', '3', '--speed-rpm', '50', '--out', str(path),
-                 '--no-progress']) == 0
-    return path
-
-
-def _load(*args, **kwargs):
-    with warnings.catch_warnings():
-        warnings.simplefilter('ignore', DatasetWarning)
-        return load_recording(*args, **kwargs)
+    return simulated_recording(tmp_path_factory, 'ds', 3, 50)
 
 
 def test_simulate_file_columns_rates_and_time_base(sim):
-    rec = _load(sim)
+    rec = load_quietly(sim)
     assert rec.duration_s == pytest.approx(3.0)
     assert (rec.window_start_s, rec.window_end_s) == (0.0, pytest.approx(3.0))
     accel, truth, drive = rec['/rig/accel'], rec['/rig/truth'], rec['/drive/state']
@@ -71,7 +61,7 @@ def test_simulate_file_columns_rates_and_time_base(sim):
 
 
 def test_columns_equal_the_decoded_messages(sim):
-    rec = _load(sim)
+    rec = load_quietly(sim)
     xs, efforts, stamps = [], [], []
     for _, _, _, _, msg in iter_messages(sim, topics=['/rig/truth']):
         xs.append(msg.position[0])
@@ -84,14 +74,14 @@ def test_columns_equal_the_decoded_messages(sim):
 
 
 def test_window_selects_by_time_from_the_start(sim):
-    rec = _load(sim, start_s=1.0, end_s=2.0)
+    rec = load_quietly(sim, start_s=1.0, end_s=2.0)
     accel = rec['/rig/accel']
     t = accel.t_s(rec.t0_ns)
     assert len(accel) == 1000
     assert t[0] >= 1.0 and t[-1] < 2.0
     assert (rec.window_start_s, rec.window_end_s) == (1.0, 2.0)
     assert '/drive/command' in rec.missing          # commanded once, at 0 s
-    clipped = _load(sim, start_s=2.5, end_s=99.0)
+    clipped = load_quietly(sim, start_s=2.5, end_s=99.0)
     assert clipped.window_end_s == pytest.approx(3.0)
     assert len(clipped['/rig/accel']) == 501        # 2.500 s to 3.000 s, both kept
 
@@ -131,7 +121,7 @@ def test_bag_directory(sim, tmp_path):
     bag = tmp_path / 'bag'
     bag.mkdir()
     (bag / 'bag_0.mcap').write_bytes(sim.read_bytes())
-    rec = _load(bag)
+    rec = load_quietly(bag)
     assert len(rec['/rig/accel']) == 3000
 
 
@@ -210,7 +200,7 @@ def test_log_times_join_the_stamp_clock(tmp_path):
     """Nodes on simulated time: stamps 5 s behind the receive times (log times)."""
     path = tmp_path / 'shifted.mcap'
     info = _odd_recording(path, clock_shift_ns=-5_000_000_000)
-    rec = _load(path)
+    rec = load_quietly(path)
     assert rec.clock_offset_ns == pytest.approx(-5e9, abs=1e5)
     # /drive/state and /drive/command (log-timed) land on the stamp clock of /rig/accel
     t_cmd = rec['/drive/command'].t_ns[0]
@@ -227,7 +217,7 @@ def test_out_of_order_and_duplicate_stamps(tmp_path):
         for j, s in enumerate(stamps):
             rec.write('/rig/accel', imu(T0 + s * 1_000_000, 'stator', float(s), 0.0, 1e-4),
                       T0 + (j + 1) * 1_000_000)
-    rec = _load(path)
+    rec = load_quietly(path)
     accel = rec['/rig/accel']
     assert accel.reordered and accel.n_dropped == 1 and accel.irregular
     np.testing.assert_array_equal(accel['ax'], [1, 2, 3, 4, 5, 6, 7, 8, 9])
@@ -256,10 +246,10 @@ def _assert_same(a, b) -> None:
 
 def test_raw_cdr_fast_path_equals_the_decoder(sim, tmp_path):
     """The byte-layout reader gives exactly what mcap_ros2's decoder gives."""
-    _assert_same(_load(sim), _load(sim, fast=False))
+    _assert_same(load_quietly(sim), load_quietly(sim, fast=False))
     odd = tmp_path / 'odd.mcap'
     _odd_recording(odd)                       # reordered joints, empty effort sequences
-    _assert_same(_load(odd), _load(odd, fast=False))
+    _assert_same(load_quietly(odd), load_quietly(odd, fast=False))
 
 
 def test_layout_change_falls_back_to_the_decoder(tmp_path):
@@ -277,7 +267,7 @@ def test_layout_change_falls_back_to_the_decoder(tmp_path):
             rec.write('/rig/truth', msg, ts)
             rec.write('/rig/accel', imu(ts, 'stator' if k < 30 else 'chuck', 1.0 * k, 0.0,
                                         1e-4), ts)
-    fast, slow = _load(path), _load(path, fast=False)
+    fast, slow = load_quietly(path), load_quietly(path, fast=False)
     _assert_same(fast, slow)
     np.testing.assert_allclose(fast['/rig/truth']['x'], 1e-3 * np.arange(40))
     np.testing.assert_allclose(fast['/rig/accel']['ax'], np.arange(40.0))

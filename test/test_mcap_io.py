@@ -612,3 +612,163 @@ def test_wrong_profile_and_missing_file_are_recording_errors(tmp_path):
         summary(tmp_path / 'missing.mcap')
     with pytest.raises(RecordingError, match='own input'):
         recover(path, path)
+
+
+# -- the direct writer (records packed into the chunk buffer) ---------------------------------
+def _engine_file(path: Path, engine: str, compression: str) -> list[tuple]:
+    """Two topics (one joining mid-stream), jittered times, a metadata record, small chunks.
+
+    Returns [(topic, log_time, publish_time, sequence, data)] in write order.
+    """
+    import random
+    rng = random.Random(7)
+    from drill_twin.recording import cdr
+    encode = {'/rig/accel': cdr.encoder('sensor_msgs/msg/Imu'),
+              '/twin/state': cdr.encoder('sensor_msgs/msg/JointState')}
+    written = []
+    with McapRecorder(path, engine=engine, compression=compression, chunk_size=20_000,
+                      flush_interval_s=None) as rec:
+        rec.add_channel('/rig/accel', 'sensor_msgs/msg/Imu')
+        for i in range(1500):
+            if i == 400:
+                rec.add_channel('/twin/state', 'sensor_msgs/msg/JointState')
+            if i == 900:
+                rec.add_metadata('drill_twin.loss', {'/rig/accel': '{"lost": 0}'})
+            topics = ['/rig/accel'] + (['/twin/state'] if i >= 400 else [])
+            for topic in topics:
+                t = T0 + i * 1_000_000 + rng.randint(-3_000_000, 3_000_000)  # not sorted
+                msg = (sample('sensor_msgs/msg/Imu', i) if topic == '/rig/accel' else
+                       sample('sensor_msgs/msg/JointState', i))
+                data = encode[topic](msg)
+                written.append((topic, t, t - 500, (i * 7) % 2 ** 32, data))
+                rec.write_raw(topic, data, t, t - 500, (i * 7) % 2 ** 32)
+    return written
+
+
+@pytest.mark.parametrize('compression', ['zstd', 'lz4', 'none'])
+def test_direct_writer_writes_the_mcap_library_bytes(tmp_path, compression):
+    """Same input, same file name: the direct engine's file is byte-identical to mcap's."""
+    (tmp_path / 'a').mkdir()
+    (tmp_path / 'b').mkdir()
+    direct, library = tmp_path / 'a' / 'x.mcap', tmp_path / 'b' / 'x.mcap'
+    written = _engine_file(direct, 'direct', compression)
+    assert _engine_file(library, 'mcap', compression) == written
+    assert direct.read_bytes() == library.read_bytes()
+    with open(direct, 'rb') as f:
+        reader = make_reader(f)
+        got = [(c.topic, m.log_time, m.publish_time, m.sequence, m.data)
+               for _, c, m in reader.iter_messages(log_time_order=False)]
+        info = reader.get_summary()
+    assert got == written                      # every record decodes to what was written
+    assert info.statistics.message_count == len(written)
+    assert len(info.chunk_indexes) > 5
+
+
+def test_direct_writer_message_indexes_point_at_their_records(tmp_path):
+    path = tmp_path / 'x.mcap'
+    written = _engine_file(path, 'direct', 'zstd')
+    data = path.read_bytes()
+    with open(path, 'rb') as f:
+        info = make_reader(f).get_summary()
+    import zstandard
+    found = []
+    for index in info.chunk_indexes:
+        head = index.chunk_start_offset + 9
+        start, end, size, crc, clen = struct.unpack_from('<QQQII', data, head)
+        body = head + 32 + clen
+        (n,) = struct.unpack_from('<Q', data, body)
+        records = zstandard.ZstdDecompressor().decompress(data[body + 8:body + 8 + n],
+                                                          max_output_size=size)
+        assert len(records) == size == index.uncompressed_size
+        times = []
+        for channel_id, offset in index.message_index_offsets.items():
+            opcode, length, chan, rlen = struct.unpack_from('<BQHI', data, offset)
+            assert (opcode, chan, length) == (Opcode.MESSAGE_INDEX, channel_id, 6 + rlen)
+            pairs = np.frombuffer(data, '<u8', rlen // 8, offset + 15).reshape(-1, 2)
+            for log_time, rec_offset in pairs:
+                op, _, chan2, seq, t, pub = struct.unpack_from('<BQHIQQ', records,
+                                                               int(rec_offset))
+                assert (op, chan2, t) == (Opcode.MESSAGE, channel_id, log_time)
+                found.append((info.channels[chan2].topic, t, pub, seq))
+            times += list(pairs[:, 0])
+        assert (min(times), max(times)) == (start, end) == (index.message_start_time,
+                                                            index.message_end_time)
+    assert sorted(found) == sorted(w[:4] for w in written)
+    counts = {info.channels[c].topic: n
+              for c, n in info.statistics.channel_message_counts.items()}
+    assert counts == {'/rig/accel': 1500, '/twin/state': 1100}
+
+
+def test_unfinished_direct_file_reads_back_to_its_last_flushed_chunk(tmp_path):
+    """Cut anywhere: exactly the messages of the chunk records written whole read back."""
+    path = tmp_path / 'x.mcap'
+    rec = McapRecorder(path, flush_interval_s=None)
+    rec.add_channel('/drive/command', 'std_msgs/msg/Float64')
+    ends, count = [], 0
+    for chunk in range(6):
+        for i in range(50):
+            rec.write('/drive/command', {'data': float(count)}, T0 + count)
+            count += 1
+        rec.flush()
+        ends.append((os.path.getsize(path), count))
+    data = path.read_bytes()           # never finished: no summary, no footer
+    rec.finish()
+    cuts = []
+    for (end, n), (next_end, next_n) in zip(ends, ends[1:]):
+        # at a flush; inside the next chunk record; inside its message index (the chunk
+        # record is whole then: its messages read back)
+        cuts += [(end, n), (end + 20, n), (next_end - 5, next_n)]
+    for cut, n in cuts:
+        part = tmp_path / 'part.mcap'
+        part.write_bytes(data[:cut])
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter('always')
+            got = [t for _, _, t, _, _ in iter_messages(part)]
+        assert got == [T0 + k for k in range(n)], cut
+        assert any(w.category is RecordingWarning for w in caught), (cut, caught)
+
+
+def test_raw_writer_checks_like_write_raw(tmp_path):
+    with McapRecorder(tmp_path / 'x.mcap') as rec:
+        rec.add_channel('/drive/command', 'std_msgs/msg/Float64')
+        put = rec.raw_writer('/drive/command')
+        with pytest.raises(RecordingError, match=r'sequence=4294967296 is outside'):
+            put(b'\x00\x01\x00\x00' + bytes(8), T0, T0, 2 ** 32)
+        with pytest.raises(RecordingError, match='publish_time_ns must be an integer'):
+            put(b'\x00\x01\x00\x00' + bytes(8), T0, 1.5)
+        with pytest.raises(RecordingError, match='serialised CDR bytes'):
+            put('text', T0, T0, 1)
+        put(b'\x00\x01\x00\x00' + bytes(8), T0, T0, 1)
+        assert rec.message_counts == {'/drive/command': 1}
+        with pytest.raises(RecordingError, match='no channel'):
+            rec.raw_writer('/nope')
+    with pytest.raises(RecordingError, match='already finished'):
+        put(b'\x00\x01\x00\x00' + bytes(8), T0, T0, 2)
+    with open(tmp_path / 'x.mcap', 'rb') as f:
+        assert [m.sequence for *_, m in make_reader(f).iter_messages()] == [1]
+
+
+def test_unknown_engine_is_a_clear_error(tmp_path):
+    with pytest.raises(RecordingError, match=r"engine='fast' is not one of \('direct', 'mcap'\)"):
+        McapRecorder(tmp_path / 'x.mcap', engine='fast')
+
+
+def test_summary_takes_counts_and_spans_from_the_message_indexes(tmp_path):
+    path = tmp_path / 'x.mcap'
+    written = _engine_file(path, 'direct', 'zstd')     # times jittered, not sorted
+    info = summary(path)
+    for topic in ('/rig/accel', '/twin/state'):
+        times = [t for name, t, *_ in written if name == topic]
+        got = info['topics'][topic]
+        assert (got['count'], got['start_ns'], got['end_ns']) == (len(times), min(times),
+                                                                  max(times))
+    assert info['message_count'] == len(written) and info['indexed']
+    data = bytearray(path.read_bytes())
+    with open(path, 'rb') as f:
+        offset = next(iter(make_reader(f).get_summary().chunk_indexes[2]
+                           .message_index_offsets.values()))
+    data[offset] = Opcode.METADATA                       # not a message index any more
+    bad = tmp_path / 'bad.mcap'
+    bad.write_bytes(bytes(data))
+    with pytest.raises(RecordingError, match=f'damaged message index .*byte {offset}.*recover'):
+        summary(bad)

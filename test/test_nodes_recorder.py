@@ -152,11 +152,12 @@ def read_rosbags(path: Path) -> dict:
 
 
 # -- tests ---------------------------------------------------------------------------------
-def test_records_exactly_what_was_published(ctx, executor, tmp_path):
+@pytest.mark.parametrize('engine', ['direct', 'mcap'])
+def test_records_exactly_what_was_published(ctx, executor, tmp_path, engine):
     path = tmp_path / 'live.mcap'
     pub_node = Node('rec_test_pub', context=ctx)
     pubs = publishers(pub_node)
-    recorder = make_recorder(ctx, path, topics=list(STREAMS))
+    recorder = make_recorder(ctx, path, topics=list(STREAMS), writer_engine=engine)
     executor.add_node(pub_node)
     executor.add_node(recorder)
     wait_joined(executor, recorder, pubs)
@@ -287,6 +288,8 @@ def test_refuses_to_overwrite(ctx, tmp_path):
     assert summary(path)['indexed']
     with pytest.raises(ConfigError, match='compression'):
         make_recorder(ctx, tmp_path / 'x.mcap', compression='gzip')
+    with pytest.raises(ConfigError, match="writer_engine.*'direct', 'mcap'"):
+        make_recorder(ctx, tmp_path / 'x.mcap', writer_engine='fast')
 
 
 def _recorder_cmd(*params: str) -> list[str]:

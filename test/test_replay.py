@@ -34,7 +34,7 @@ def test_every_message_once_with_original_spacing(recording):
     assert stats.published == {'/rig/accel': info['topics']['/rig/accel']['count'],
                                '/drive/state': info['topics']['/drive/state']['count']}
     # inter-arrival of the 1 kHz stream follows the recording, 1 ms on average; typical
-    # lateness is well under a millisecond (bench/bench_replay.py measures the tails; on
+    # lateness is well under a millisecond (bench/bench_replay.py reports the p99; on
     # a loaded machine they reach tens of ms, so they are not asserted here)
     t = np.array([w for topic, w, _ in got if topic == '/rig/accel'])
     assert np.mean(np.diff(t)) == pytest.approx(1e-3, rel=0.02)
@@ -77,6 +77,34 @@ def test_loop_plays_again(recording):
     n = summary(recording)['topics']['/drive/state']['count']
     assert r.stats.loops >= 2 and len(got) >= 2 * n
     assert got[n] == got[0]                                    # the second pass starts over
+
+
+def test_a_pause_during_a_wait_delays_the_waiting_message_by_its_length(recording):
+    # /drive/state every 10 ms at rate 0.02: one message every 0.5 s of wall time. A pause
+    # of 1 s that begins 0.1 s after the first message moves the second to 1.5 s; the old
+    # wait kept the due time it computed before the pause and published it at the resume
+    got = []
+    r = Replayer(str(recording), ReplayOptions(rate=0.02, duration=0.025,
+                                               topics=['/drive/state']),
+                 lambda topic, t, data: got.append(time.monotonic()))
+    import threading
+    th = threading.Thread(target=r.run)
+    th.start()
+    deadline = time.monotonic() + 10
+    while not got and time.monotonic() < deadline:
+        time.sleep(0.001)
+    time.sleep(0.1)
+    r.pause()
+    paused_at = time.monotonic()
+    time.sleep(1.0)
+    r.resume()
+    resumed_at = time.monotonic()
+    th.join(10)
+    assert len(got) >= 2
+    pause = resumed_at - paused_at
+    # the second message waits out its interval (0.5 s) plus the pause, never less
+    assert got[1] - got[0] >= 0.5 + pause - 0.02, (got[1] - got[0], pause)
+    assert got[1] - resumed_at >= 0.3
 
 
 def test_timing_by_header_stamp(tmp_path, recording):
@@ -123,6 +151,95 @@ def test_bag_directory_with_metadata(tmp_path, recording):
     _, stats, _ = _replay(bag, rate=50.0, topics=['/drive/state'])
     assert stats.published['/drive/state'] == summary(recording)['topics']['/drive/state'][
         'count']
+
+
+def test_chunk_reader_gives_the_index_readers_messages_in_its_order(tmp_path, recording):
+    """The replay reads indexed files chunk by chunk; messages and order are the mcap
+    library's log-time order, also when chunks overlap in log time (jittered log times)."""
+    from drill_twin.recording.reader import iter_raw
+    from drill_twin.recording.replay import _raw_messages
+    from drill_twin.recording.writer import McapRecorder
+    out = tmp_path / 'overlap.mcap'
+    rng = np.random.default_rng(1)
+    with McapRecorder(out) as rec:
+        for topic in ('/rig/accel', '/drive/state'):
+            rec.add_channel(topic, summary(recording)['topics'][topic]['type'])
+        for topic, _, log, pub, data, _ in iter_raw(recording, ['/rig/accel', '/drive/state']):
+            rec.write_raw(topic, data, log + int(rng.uniform(0, 300e6)), pub)
+        # (a late message in every chunk: chunks overlap in log time)
+    for path in (recording, out):
+        topics = ['/rig/accel', '/drive/state']
+        for lo, hi in ((0, 2**62), (summary(path)['start_ns'] + 10**9,
+                                    summary(path)['start_ns'] + 2 * 10**9)):
+            want = [(t, ty, log, d) for t, ty, log, _, d, _ in iter_raw(path, topics, lo, hi)]
+            got = list(_raw_messages(str(path), topics, lo, hi))
+            assert len(got) == len(want) > 0 and got == want, path
+
+
+def _consumer(rate_hz):
+    """A consumer taking ``rate_hz`` messages per second in a thread: (backlog, stop)."""
+    import threading
+    published, taken = [0], [0]
+    stop = threading.Event()
+
+    def take():
+        t0 = time.monotonic()
+        while not stop.wait(0.001):
+            taken[0] = min(published[0], int((time.monotonic() - t0) * rate_hz))
+    threading.Thread(target=take, daemon=True).start()
+    return published, lambda: published[0] - taken[0], stop
+
+
+def test_flow_control_holds_the_replay_while_the_consumer_lags(recording):
+    # /rig/accel at 1 kHz replayed at rate 4 into a consumer that takes 1.5 k messages/s:
+    # the replay holds whenever 40 are outstanding, so it runs at ~1.5, and the clock
+    # never runs backwards nor ahead of the message it waits for
+    published, backlog, stop = _consumer(1500)
+    clock, sent = [], []
+
+    def publish(topic, type_name, data):
+        published[0] += 1
+        sent.append(r.position_ns)
+    r = Replayer(str(recording), ReplayOptions(rate=4.0, duration=1.5,
+                                               topics=['/rig/accel']), publish,
+                 clock=lambda t: clock.append((t, len(sent))))
+    r.flow_control(backlog, 40)
+    t_msgs = [t for _, _, t, _ in r._read()]
+    try:
+        stats = r.run()
+    finally:
+        stop.set()
+    assert stats.published == {'/rig/accel': len(t_msgs)} and len(t_msgs) > 1400
+    assert stats.holds > 0 and stats.held_s > 0.2 and stats.stalls == 0
+    # the most ever outstanding: the bound plus the messages between two looks
+    from drill_twin.recording.replay import BACKLOG_EVERY
+    assert stats.max_backlog <= 40 + BACKLOG_EVERY
+    # what the summary reports: ~1.5 (the consumer's pace), not the requested 4
+    assert 1.0 < stats.effective_rate < 2.2, stats.effective_rate
+    ticks = [t for t, _ in clock]
+    assert ticks == sorted(ticks)
+    for t, n in clock:            # a tick after n messages: not past message n + 1
+        if n < len(t_msgs):
+            assert t <= t_msgs[n]
+
+
+def test_flow_control_gives_up_on_a_consumer_that_never_takes(recording, monkeypatch):
+    from drill_twin.recording import replay
+    monkeypatch.setattr(replay, 'HOLD_STALL_S', 0.2)
+    r = Replayer(str(recording), ReplayOptions(rate=5.0, duration=0.5,
+                                               topics=['/rig/accel']), lambda *a: None)
+    r.flow_control(lambda: sum(r.stats.published.values()), 100)
+    n = len(list(r._read()))
+    stats = r.run()
+    assert stats.published == {'/rig/accel': n}             # everything, once
+    # stalled at 100, 200...: the messages it never takes are left out of the count
+    assert stats.stalls == 4 and stats.held_s == pytest.approx(0.8, abs=0.3)
+
+
+def test_flow_control_refuses_a_bound_below_one(recording):
+    r = Replayer(str(recording), ReplayOptions(), lambda *a: None)
+    with pytest.raises(ConfigError, match='backlog bound = 0 is out of range'):
+        r.flow_control(lambda: 0, 0)
 
 
 @pytest.mark.parametrize('kw,frag', [({'rate': 0}, 'rate = 0'),
@@ -270,3 +387,21 @@ def test_wait_for_subscribers_gives_up_with_a_log_line(lab, future_accel, capfd)
     assert node.replayer.stats.first_publish - began >= 0.5        # timeout + delay
     assert ('subscriptions not matched after 0.3 s: /rig/accel (0 of 1); publishing anyway'
             in capfd.readouterr().err)
+
+
+def test_replay_command_sets_up_the_middleware_as_every_executable(recording, monkeypatch,
+                                                                    capfd):
+    # drill-twin replay runs nodes.runtime.prepare_middleware before rclpy.init: without a
+    # profile of the user's it points Fast DDS at the package's (2 s participant lease)
+    from drill_twin.nodes import runtime
+    for var in runtime.PROFILE_VARS:
+        monkeypatch.delenv(var, raising=False)
+    monkeypatch.delenv('DRILL_TWIN_DDS_SETUP', raising=False)
+    monkeypatch.delenv('RMW_IMPLEMENTATION', raising=False)
+    monkeypatch.setenv('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')  # restored afterwards
+    assert main(['replay', str(recording), '--duration', '0.05', '--rate', '5',
+                 '--topics', '/drive/state', '--match-timeout', '0', '--no-progress']) == 0
+    import os
+    path = os.environ.get(runtime.PROFILE_VARS[0])
+    assert path and open(path).read() == runtime.FASTDDS_PROFILE
+    assert 'replayed' in capfd.readouterr().out

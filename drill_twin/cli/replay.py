@@ -61,13 +61,71 @@ def replay_parameters(args: argparse.Namespace) -> list:
     return params
 
 
+#: flow control of a replay into a recorder of the same process (``drill-twin lab --replay``,
+#: single process): the replay holds while the recorder has not taken this share of the
+#: shallowest reader queue on a replayed topic (the twin's /drive/state, STATE_QOS; the
+#: recorder's queue_depth) -- the executor that feeds the recorder feeds the twin and the
+#: analysis in the same order
+BACKLOG_SHARE = 0.8
+
+
+def recorder_backlog(recorder, replayer):
+    """``backlog()``: the most messages on one replayed topic that the replay published
+    and the in-process ``recorder`` has neither written nor counted lost."""
+    published = replayer.stats.published
+    last = [0]
+
+    def backlog() -> int:
+        try:
+            counts, lost = recorder.message_counts, recorder.lost_counts
+        except RuntimeError:      # the recorder joined a topic during the look: next time
+            return last[0]
+        last[0] = max((n - counts.get(t, 0) - lost.get(t, 0) for t, n in published.items()),
+                      default=0)
+        return last[0]
+    return backlog
+
+
+def replay_flow_control(replayer, recorder) -> int:
+    """The replay holds while the in-process ``recorder`` lags (:data:`BACKLOG_SHARE`);
+    returns the bound in messages."""
+    from drill_twin.nodes.qos import STATE_QOS
+    bound = max(1, int(BACKLOG_SHARE * min(STATE_QOS.depth,
+                                           recorder.params.values['queue_depth'])))
+    replayer.flow_control(recorder_backlog(recorder, replayer), bound)
+    return bound
+
+
+def replay_figures(replayer, requested: float) -> dict:
+    """What an end-of-run summary says of a replay: counts, lateness, rates, holds."""
+    st = replayer.stats
+    return {'replayed': dict(st.published), 'lateness': st.lateness_summary(),
+            'replay_rate': {'requested': float(requested), 'effective': st.effective_rate,
+                            'flow_control': replayer.flow_controlled, 'holds': st.holds,
+                            'held_s': st.held_s, 'stalls': st.stalls,
+                            'max_backlog': st.max_backlog}}
+
+
+def rate_line(r: dict) -> str:
+    """``rate 2 requested, 1.42 effective (flow control: 812 holds, 6.1 s)``."""
+    eff = r['effective']
+    text = f'rate {r["requested"]:g} requested, ' + (
+        f'{eff:.3g} effective' if eff == eff else 'effective rate unknown')
+    if r.get('flow_control'):
+        text += (f' (flow control: {r["holds"]} holds, {r["held_s"]:.1f} s'
+                 + (f', {r["stalls"]} stalls' if r['stalls'] else '') + ')')
+    return text
+
+
 def cmd_replay(args: argparse.Namespace) -> int:
     import rclpy
     from rclpy.signals import SignalHandlerOptions
     from drill_twin.cli.progress import ProgressBar, warnings_as_lines
-    from drill_twin.nodes.runtime import close_nodes, make_executor, spin_until
+    from drill_twin.nodes.runtime import (close_nodes, make_executor, prepare_middleware,
+                                          spin_until)
     from drill_twin.nodes.replay import ReplayNode
     with warnings_as_lines('drill-twin replay'):
+        prepare_middleware()  # as every executable: stale shm cleaned, 2 s lease profile
         context = rclpy.Context()
         rclpy.init(context=context, signal_handler_options=SignalHandlerOptions.NO)
         node = executor = None
@@ -87,8 +145,10 @@ def cmd_replay(args: argparse.Namespace) -> int:
             stats = node.replayer.stats
             late = stats.lateness_summary()
             print(f'replayed {sum(stats.published.values())} messages on '
-                  f'{len(stats.published)} topics in {stats.wall_s:.2f} s; schedule '
-                  f'lateness median {late["median_ms"]:.3f} ms, p99 {late["p99_ms"]:.2f} ms')
+                  f'{len(stats.published)} topics in {stats.wall_s:.2f} s '
+                  f'({rate_line(replay_figures(node.replayer, args.rate)["replay_rate"])}); '
+                  f'schedule lateness median {late["median_ms"]:.3f} ms, '
+                  f'p99 {late["p99_ms"]:.2f} ms')
             if node.error:
                 raise node.error
             return 0

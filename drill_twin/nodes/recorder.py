@@ -44,13 +44,11 @@ from rclpy.topic_or_service_is_hidden import topic_or_service_is_hidden
 from drill_twin.config import param_metadata
 from drill_twin.contract import msgdefs
 from drill_twin.errors import ConfigError, RecordingError
-from drill_twin.recording.writer import LOSS_METADATA, McapRecorder
+from drill_twin.recording.writer import ENGINES, LOSS_METADATA, McapRecorder
 from drill_twin.nodes.messages import message_class
 from drill_twin.nodes.parameters import NodeParameters
-from drill_twin.nodes.qos import offered_qos_yaml, subscription_qos
+from drill_twin.nodes.qos import offered_qos_yaml, recorder_queue_depth, subscription_qos
 from drill_twin.nodes.runtime import run_nodes, take_pending
-
-_U32_MASK = 0xFFFFFFFF
 
 
 def _share_dirs(pkg: str) -> list[Path]:
@@ -116,7 +114,7 @@ class _RawCallback:
     def __init__(self, node: 'RecorderNode', topic: str) -> None:
         self.topic = topic
         self.node = node
-        self.write = node._mcap.write_raw
+        self.write = node._mcap.raw_writer(topic)
         self.now_ns = node._now_ns
         self.last = -2           # last sequence number of the current publisher run
         self.runs: list[int] = []  # last sequence number of each publisher run
@@ -156,7 +154,7 @@ class _RawCallback:
         elif seq:
             self.gap(seq)
         try:
-            self.write(self.topic, msg, t_ns, src, seq & _U32_MASK)
+            self.write(msg, t_ns, src, seq & 0xFFFFFFFF)
         except RecordingError as exc:
             self.node._write_failed(self.topic, exc)
 
@@ -176,8 +174,13 @@ RECORDER_PARAMETERS = {
                                            choices=('zstd', 'lz4', 'none'))),
     'discovery_period': (0.5, param_metadata('s', 0.01, 3600.0, read_only=True,
                                              desc='topic discovery polling period')),
-    'queue_depth': (1000, param_metadata('messages', 1, 1_000_000, read_only=True,
-                                         desc='KEEP_LAST depth of each subscription')),
+    'queue_depth': (recorder_queue_depth(1000.0), param_metadata(
+        'messages', 1, 1_000_000, read_only=True,
+        desc='KEEP_LAST depth of each subscription')),
+    'writer_engine': ('direct', param_metadata(
+        '-', read_only=True, choices=ENGINES,
+        desc='MCAP writer: direct (records packed into the chunk buffer) or mcap (the mcap '
+             "library's Writer, the reference; same bytes, ~5x the CPU per message)")),
 }
 
 
@@ -189,7 +192,9 @@ class RecorderNode(Node):
     required), ``overwrite`` (bool, False: an existing file is refused), ``topics`` (str[],
     empty: every non-hidden topic), ``exclude`` (str[]), ``flush_interval`` (s, 1.0: a
     crash loses at most this much), ``compression`` (zstd | lz4 | none),
-    ``discovery_period`` (s, 0.5), ``queue_depth`` (KEEP_LAST depth, 1000: 1 s at 1 kHz).
+    ``discovery_period`` (s, 0.5), ``queue_depth`` (KEEP_LAST depth, 2000: the 2 s of
+    history the per-sample streams offer at 1 kHz, ``stream_qos``), ``writer_engine``
+    (direct | mcap: the writer implementation, same bytes).
     See the module docstring for times and QoS.
 
     Raises
@@ -231,7 +236,8 @@ class RecorderNode(Node):
         try:
             self._mcap = McapRecorder(self.output, overwrite=p['overwrite'],
                                       compression=p['compression'],
-                                      flush_interval_s=p['flush_interval'])
+                                      flush_interval_s=p['flush_interval'],
+                                      engine=p['writer_engine'])
         except RecordingError as exc:
             if not p['overwrite'] and os.path.exists(self.output):
                 raise RecordingError(f'refusing to overwrite existing recording '

@@ -5,13 +5,21 @@ and decompressed in threads; the records of a chunk are located by vectorised sc
 its framing, and the messages of a fixed-layout topic are sliced into columns with one
 gather per field, after every message is checked against the layout of the topic's first
 message. A topic that fails the check is decoded instead (rules: docs/design.md).
+
+Size: one pool job (``_work``) reads, inflates into a reused buffer, locates the records and
+gathers every topic's columns of 4 chunks in one pass; the chunk framing and the column
+gathers share that job's private buffers and word views, so they stay one module (the
+replayer uses only the public ``Chunk``, ``chunk_plan`` and ``decompress_chunk``).
 """
 from __future__ import annotations
 
 from collections import deque
 from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+import functools
 import os
 import struct
+import threading
 from typing import Any, Callable, Iterator, Optional
 import zlib
 
@@ -21,6 +29,11 @@ import numpy as np
 from numpy.typing import NDArray
 import zstandard
 
+try:                     # zlib-ng's CRC-32 (the same IEEE polynomial) is ~5x zlib 1.2's
+    from zlib_ng.zlib_ng import crc32 as _crc32
+except ImportError:      # pragma: no cover - the optional speed-up is not installed
+    _crc32 = zlib.crc32
+
 from drill_twin.contract.stamps import join_ns_array
 from drill_twin.errors import RecordingError
 from drill_twin.recording.extract import FloatArray, RawCollector, read_decoded, read_raw
@@ -28,6 +41,10 @@ from drill_twin.recording.reader import Source
 
 Int64Array = NDArray[np.int64]
 _MESSAGE_HEAD = 2 + 4 + 8 + 8          # channel id, sequence, log time, publish time
+_MESSAGE_INDEX = 0x07
+#: Chunks inflated into one buffer and gathered together by a pool job (~4 MB): the
+#: per-topic numpy calls, not the bytes, were most of a 1 MB chunk's cost.
+CHUNKS_PER_JOB = 4
 
 
 def _view(buf: NDArray[np.uint8], dtype: str) -> NDArray[Any]:
@@ -39,24 +56,6 @@ def _view(buf: NDArray[np.uint8], dtype: str) -> NDArray[Any]:
 
 def _u64(buf: NDArray[np.uint8], at: Int64Array) -> NDArray[np.uint64]:
     return _view(buf, '<u8')[at]
-
-
-def word_check(offset: int, ref: bytes) -> tuple[Int64Array, NDArray[np.uint64]]:
-    """``(byte offsets, 8-byte words)`` covering ``ref`` at ``offset`` (ref >= 8 bytes), or
-    ``(offsets, single bytes)`` for a shorter ``ref``: what :func:`rows_equal` compares."""
-    if len(ref) < 8:
-        return offset + np.arange(len(ref)), np.frombuffer(ref, np.uint8)
-    steps = np.unique(np.r_[np.arange(0, len(ref) - 7, 8), len(ref) - 8])
-    words = np.array([int.from_bytes(ref[k:k + 8], 'little') for k in steps], np.uint64)
-    return offset + steps, words
-
-
-def rows_equal(buf: NDArray[np.uint8], at: Int64Array,
-               check: tuple[Int64Array, NDArray[Any]]) -> bool:
-    """True if every message starting at ``at`` holds the :func:`word_check` bytes."""
-    steps, want = check
-    values = _view(buf, '<u8') if want.dtype == np.uint64 else buf
-    return bool((values[at[:, None] + steps] == want).all())
 
 
 def _walk(buf: NDArray[np.uint8]) -> tuple[Int64Array, Int64Array]:
@@ -123,26 +122,285 @@ class Chunk:
         self.data_len = lengths - _MESSAGE_HEAD
 
 
-def _decompress(fd: int, offset: int, length: int) -> Chunk:
-    """Read the chunk record at ``offset`` (file descriptor ``fd``), inflate and index it."""
+def _record(fd: int, offset: int, length: int) -> tuple[str, memoryview, int, int]:
+    """(compression, compressed body, uncompressed size, CRC) of the chunk record at
+    ``offset`` (file descriptor ``fd``)."""
     raw = os.pread(fd, length, offset)
     if len(raw) < 9 + 32:
         raise ValueError('chunk record cut off')
     start, end, size, crc, n = struct.unpack_from('<QQQII', raw, 9)
     compression = raw[41:41 + n].decode('utf-8')
     (n_data,) = struct.unpack_from('<Q', raw, 41 + n)
-    body = raw[49 + n:49 + n + n_data]
+    body = memoryview(raw)[49 + n:49 + n + n_data]
     if len(body) != n_data:
         raise ValueError('chunk data cut off')
-    if compression == 'zstd':
-        data = zstandard.decompress(body, size)
-    elif compression == 'lz4':
-        data = lz4.frame.decompress(body)
-    else:
-        data = body
-    if crc and zlib.crc32(data) != crc:
+    return compression, body, size, crc
+
+
+def _inflate(compression: str, body: memoryview, size: int) -> bytes:
+    """The chunk data inflated; ValueError if it does not inflate (damage)."""
+    try:
+        if compression == 'zstd':
+            return zstandard.decompress(body, size)
+        if compression == 'lz4':
+            return lz4.frame.decompress(body)
+    except (zstandard.ZstdError, RuntimeError) as exc:     # lz4 raises RuntimeError
+        raise ValueError(f'{compression} chunk data does not inflate ({exc})') from None
+    return bytes(body)
+
+
+def decompress_chunk(fd: int, offset: int, length: int) -> bytes:
+    """Read the chunk record at ``offset`` (file descriptor ``fd``), inflate, CRC-check;
+    ValueError (or struct.error) on damage."""
+    compression, body, size, crc = _record(fd, offset, length)
+    data = _inflate(compression, body, size)
+    if crc and _crc32(data) != crc:
         raise ValueError(f'chunk CRC mismatch at byte {offset}')
-    return Chunk(data)
+    return data
+
+
+_LOCAL = threading.local()          # a zstd context per pool thread
+
+
+def _zstd_into(body: memoryview, out: NDArray[np.uint8]) -> None:
+    """Inflate the zstd frame ``body`` (its header announces ``out.size`` bytes) into
+    ``out``: no fresh 1 MB object per chunk, whose first touch of each page cost ~2x the
+    inflating itself."""
+    dctx = getattr(_LOCAL, 'dctx', None)
+    if dctx is None:
+        dctx = _LOCAL.dctx = zstandard.ZstdDecompressor()
+    view, got = memoryview(out), 0
+    try:
+        with dctx.stream_reader(body) as reader:
+            while got < out.size:
+                n = reader.readinto(view[got:])
+                if not n:
+                    raise ValueError('zstd chunk data shorter than its frame header says')
+                got += n
+    except zstandard.ZstdError as exc:
+        raise ValueError(f'zstd chunk data does not inflate ({exc})') from None
+
+
+class _Buffers:
+    """Inflated-chunk buffers, handed back once their job's results are taken."""
+
+    def __init__(self) -> None:
+        self._free: list[NDArray[np.uint8]] = []
+        self._lock = threading.Lock()
+
+    def take(self, size: int) -> NDArray[np.uint8]:
+        """A buffer of at least ``size`` bytes."""
+        with self._lock:
+            for k, b in enumerate(self._free):
+                if b.size >= size:
+                    return self._free.pop(k)
+        return np.empty(size + size // 8, dtype=np.uint8)
+
+    def give(self, buf: NDArray[np.uint8]) -> None:
+        with self._lock:
+            self._free.append(buf)
+
+
+def _index_offsets(fd: int, index: Any) -> Optional[dict[int, Int64Array]]:
+    """Record offsets in the inflated chunk per channel, from its message index records
+    (read after the chunk), or None if they are missing or do not parse."""
+    where = index.message_index_offsets
+    if not where or not index.message_index_length:
+        return None
+    base = min(where.values())
+    size = index.chunk_start_offset + index.chunk_length + index.message_index_length - base
+    if size <= 0:
+        return None
+    raw = os.pread(fd, size, base)
+    out = {}
+    for cid, off in where.items():
+        r = off - base
+        if r < 0 or r + 15 > len(raw) or raw[r] != _MESSAGE_INDEX:
+            return None
+        channel, n = struct.unpack_from('<HI', raw, r + 9)
+        if channel != cid or n % 16 or r + 15 + n > len(raw):
+            return None
+        entries = np.frombuffer(raw, '<i8', count=n // 8, offset=r + 15)
+        out[cid] = entries[1::2]
+    return out
+
+
+def _chain(buf: NDArray[np.uint8], offsets: dict[int, Int64Array]
+           ) -> Optional[tuple[Int64Array, Int64Array]]:
+    """(record starts, lengths) of the chunk's messages in file order, if the message index
+    offsets are exactly the chunk's message records (after a few leading schema or channel
+    records); None if they are not (then the chunk is scanned)."""
+    n = buf.size
+    every = np.concatenate(list(offsets.values()))
+    if every.size > 1 and np.any(every[1:] < every[:-1]):
+        every = np.sort(every)
+    if not every.size or every[0] < 0 or every[-1] > n - 9 - 22:
+        return None
+    if not np.all(buf[every] == Opcode.MESSAGE):
+        return None
+    lengths = _u64(buf, every + 1).astype(np.int64)
+    ends = every + 9 + lengths
+    if ends[-1] != n or not np.array_equal(ends[:-1], every[1:]) or lengths.min() < 22:
+        return None
+    pos = 0
+    for _ in range(64):                      # schema and channel records before the first
+        if pos >= every[0]:
+            break
+        if pos + 9 > n or buf[pos] == Opcode.MESSAGE:
+            return None
+        pos += 9 + int.from_bytes(buf[pos + 1:pos + 9], 'little')
+    return (every, lengths) if pos == every[0] else None
+
+
+@dataclass(frozen=True)
+class _Spec:
+    """How one topic's messages become a block: the 8-byte words gathered per message
+    (``index``, byte offsets in the payload), of which the first ``n_check`` must equal
+    ``want`` under ``mask`` (frame id, joint names, sequence counts), then the stamp word
+    (stamped types) and one word per column (``-1``: a NaN column)."""
+
+    length: int
+    index: Int64Array
+    mask: NDArray[np.uint64]
+    want: NDArray[np.uint64]
+    stamped: bool
+    columns: tuple[tuple[str, int], ...]
+
+    @property
+    def n_check(self) -> int:
+        return self.want.size
+
+
+def _spec(lay: Any, columns: dict[str, int], first: bytes) -> Optional[_Spec]:
+    """The :class:`_Spec` of a topic from its layout and first message (None: unsliceable)."""
+    n = lay.length
+    if n < 12:
+        return None
+    head = 8 if lay.stamped else 0
+    base = lay.keep[-1][0] - head if len(lay.keep) > int(lay.stamped) else 0
+    ranges = [(base + r, base + r + len(ref)) for r, ref in lay.counts]
+    if lay.check[1] > lay.check[0]:
+        ranges.append(lay.check)
+    words, masks = [], []
+    for a, b in ranges:
+        for p in range(a, b, 8):
+            q = min(p, n - 8)
+            bits = sum(0xFF << (8 * (j - q)) for j in range(q, q + 8) if p <= j < b)
+            words.append(q)
+            masks.append(bits)
+    index = list(words) + ([4] if lay.stamped else [])
+    cols = []
+    for name, r in columns.items():
+        if r < 0:
+            cols.append((name, -1))
+        else:
+            cols.append((name, len(index)))
+            index.append(base + r)
+    if any(q < 0 or q + 8 > n for q in index):
+        return None
+    mask = np.array(masks, dtype=np.uint64)
+    want = np.array([int.from_bytes(first[q:q + 8], 'little') for q in words],
+                    dtype=np.uint64) & mask
+    return _Spec(n, np.array(index, dtype=np.int64), mask, want, lay.stamped, tuple(cols))
+
+
+def _take(spec: _Spec, buf: NDArray[np.uint8], at: Int64Array, lengths: Int64Array
+          ) -> Optional[tuple[Optional[Int64Array], list[Optional[FloatArray]]]]:
+    """(stamps in ns or None, one array per column -- None: a NaN column) of the messages
+    at ``at``, or None if a message breaks the spec. One gather per word (each result
+    contiguous: a column is joined by block copies and freed block by block)."""
+    if not np.all(lengths == spec.length):
+        return None
+    words = _view(buf, '<u8')
+    k = spec.n_check
+    if k and not np.array_equal(words[spec.index[:k, None] + at] & spec.mask[:, None],
+                                np.broadcast_to(spec.want[:, None], (k, at.size))):
+        return None
+    stamps = None
+    if spec.stamped:
+        w = words[at + spec.index[k]]
+        stamps = join_ns_array((w & np.uint64(0xFFFFFFFF)).astype(np.uint32).view(np.int32),
+                               w >> np.uint64(32))
+    return stamps, [None if j < 0 else words[at + spec.index[j]].view('<f8')
+                    for _, j in spec.columns]
+
+
+#: One channel's messages of a chunk: (payload starts, lengths, log times), and the
+#: gathered words when the worker had the topic's spec (None: it broke the spec).
+_Part = tuple[Int64Array, Int64Array, Int64Array, Any]
+_UNSET = object()
+
+
+def _messages(fd: int, index: Any, buf: NDArray[np.uint8]
+              ) -> tuple[Int64Array, Int64Array, NDArray[np.uint16]]:
+    """(record data starts, data lengths, channels) of the messages of one inflated chunk
+    ``buf``, in file order: its message index offsets when they chain, else scanned."""
+    offsets = _index_offsets(fd, index)
+    records = None if offsets is None else _chain(buf, offsets)
+    if records is not None:                  # the channel is the record's, as when scanned
+        starts, lengths = records
+        return starts + 9, lengths, _view(buf, '<u2')[starts + 9]
+    chunk = Chunk(buf)
+    return chunk.data_start - _MESSAGE_HEAD, chunk.data_len + _MESSAGE_HEAD, chunk.channel
+
+
+def _work(fd: int, indexes: list[Any], want: set[int], known: NDArray[np.bool_],
+          specs: dict[int, _Spec], start_ns: Optional[int], end_ns: Optional[int],
+          buffers: _Buffers) -> tuple[NDArray[np.uint8], dict[int, _Part], dict[int, int]]:
+    """Everything of a few consecutive chunks that needs no shared state (a pool thread).
+
+    The chunks are inflated end to end into one buffer (from ``buffers``: give it back once
+    the parts are taken), so each topic is gathered with one set of numpy calls per job.
+    Returns the buffer, the parts per channel and, per channel, the first of the chunks
+    (0, 1, ...) that holds it: the order in which topics are met, as chunk by chunk.
+    """
+    records = [_record(fd, i.chunk_start_offset, i.chunk_length) for i in indexes]
+    inflated: list[Optional[bytes]] = []
+    for compression, body, size, _ in records:
+        direct = compression == 'zstd' and zstandard.frame_content_size(body) == size
+        inflated.append(None if direct else _inflate(compression, body, size))
+    sizes = [r[2] if d is None else len(d) for r, d in zip(records, inflated)]
+    buf = buffers.take(sum(sizes))
+    pieces, pos = [], 0
+    for index, (_, body, _, crc), data, size in zip(indexes, records, inflated, sizes):
+        out = buf[pos:pos + size]
+        if data is None:
+            _zstd_into(body, out)
+        else:
+            out[:] = np.frombuffer(data, dtype=np.uint8)
+        if crc and _crc32(out) != crc:
+            raise ValueError(f'chunk CRC mismatch at byte {index.chunk_start_offset}')
+        at, lengths, channel = _messages(fd, index, out)
+        pieces.append((at + pos, lengths, channel))
+        pos += size
+    at, lengths, channel = (np.concatenate([p[j] for p in pieces]) for j in range(3))
+    if not known[channel].all():
+        raise ValueError('a message of an unknown channel')
+    chunk_of = np.repeat(np.arange(len(pieces)), [p[0].size for p in pieces])
+    parts: dict[int, _Part] = {}
+    firsts: dict[int, int] = {}
+    for cid in np.flatnonzero(np.bincount(channel)).tolist():
+        if cid not in want:
+            continue
+        sel = channel == cid
+        firsts[cid] = int(chunk_of[np.argmax(sel)])
+        at_c, len_c = at[sel], lengths[sel]
+        logs = _u64(buf, at_c + 6).view(np.int64)
+        if start_ns is not None or end_ns is not None:
+            keep = np.ones(at_c.size, dtype=bool)
+            if start_ns is not None:
+                keep &= logs >= start_ns
+            if end_ns is not None:
+                keep &= logs < end_ns
+            if not keep.all():
+                at_c, len_c, logs = at_c[keep], len_c[keep], logs[keep]
+        if not at_c.size:
+            continue
+        at_c, len_c = at_c + _MESSAGE_HEAD, len_c - _MESSAGE_HEAD
+        spec = specs.get(cid)
+        parts[cid] = (at_c, len_c, logs, _UNSET if spec is None else
+                      _take(spec, buf, at_c, len_c))
+    return buf, parts, firsts
 
 
 def chunk_plan(src: Source, channel_ids: set[int], start_ns: Optional[int],
@@ -164,87 +422,81 @@ def chunk_plan(src: Source, channel_ids: set[int], start_ns: Optional[int],
     return sorted(plan, key=lambda i: i.chunk_start_offset)
 
 
-def iter_chunks(src: Source, plan: list[Any], threads: Optional[int] = None
-                ) -> Iterator[tuple[Any, Chunk]]:
-    """Yield ``(chunk index, Chunk)`` in plan order, inflated ahead in a thread pool.
-
-    At most ``2 * threads`` chunks are in memory at once. RecordingError on damage.
-    """
+def _results(src: Source, plan: list[Any], job: Callable[[Any], Any],
+             threads: Optional[int] = None) -> Iterator[Any]:
+    """``job(item)`` of every item of ``plan`` in order, run ahead in a thread pool (at most
+    ``2 * threads`` items in memory). RecordingError on damage."""
     threads = threads or min(4, os.cpu_count() or 1)
-    fd = src.file.fileno()
     with ThreadPoolExecutor(max_workers=threads) as pool:
         pending: deque = deque()
         todo = iter(plan)
         for index in todo:
-            pending.append((index, pool.submit(_decompress, fd, index.chunk_start_offset,
-                                               index.chunk_length)))
+            pending.append(pool.submit(job, index))
             if len(pending) >= 2 * threads:
                 break
         while pending:
-            index, future = pending.popleft()
+            future = pending.popleft()
             nxt = next(todo, None)
             if nxt is not None:
-                pending.append((nxt, pool.submit(_decompress, fd, nxt.chunk_start_offset,
-                                                 nxt.chunk_length)))
+                pending.append(pool.submit(job, nxt))
             try:
-                chunk = future.result()
+                result = future.result()
             except Exception as exc:
-                for _, f in pending:
+                for f in pending:
                     f.cancel()
                 raise RecordingError(
                     f'{src.path}: damaged data in an indexed recording ({type(exc).__name__}: '
                     f'{exc}); recover() copies out what is readable') from exc
-            yield index, chunk
+            yield result
 
 
 class ColumnCollector(RawCollector):
-    """One topic's columns, sliced block by block out of decompressed chunks."""
+    """One topic's columns, gathered block by block out of decompressed chunks."""
 
     def __init__(self, topic: str, type_name: str, first: bytes) -> None:
         super().__init__(topic, type_name, first)
-        self.blocks: list[tuple[Int64Array, Int64Array, dict[str, FloatArray]]] = []
         self.logs: list[Int64Array] = []       # non-empty once a message is taken
+        self.stamps: list[Int64Array] = []
+        self.spec = _spec(self.layout, self.columns, first) if self.ok else None
+        self.ok = self.spec is not None
+        self.blocks: list[list[FloatArray]] = [[] for _ in (self.spec.columns if self.ok
+                                                           else ())]
+
+    def add_words(self, logs: Int64Array, taken: Optional[tuple]) -> None:
+        """Take one block of :func:`_take` (None: a layout change drops the topic)."""
         if not self.ok:
             return
-        lay = self.layout
-        head = 8 if lay.stamped else 0
-        base = lay.keep[-1][0] - head if len(lay.keep) > int(lay.stamped) else 0
-        self.offsets = {c: (-1 if r < 0 else base + r) for c, r in self.columns.items()}
-        self.checks = [word_check(base + r, ref) for r, ref in lay.counts]
-        if lay.check[1] > lay.check[0]:
-            self.checks.append(word_check(lay.check[0], lay.ref))
+        if taken is None:
+            self.ok = False               # layout changed: this topic goes through the decoder
+            self.blocks, self.logs, self.stamps = [], [], []
+            return
+        stamps, cols = taken
+        self.logs.append(logs)
+        if stamps is not None:
+            self.stamps.append(stamps)
+        for store, col in zip(self.blocks, cols):
+            if col is not None:
+                store.append(col)
 
     def add_block(self, buf: NDArray[np.uint8], at: Int64Array, lengths: Int64Array,
                   logs: Int64Array) -> None:
         """Take the messages whose data start at ``at``; a layout change drops the topic."""
-        if not self.ok or not at.size:
-            return
-        lay = self.layout
-        same = bool(np.all(lengths == lay.length))
-        if same and not all(rows_equal(buf, at, check) for check in self.checks):
-            same = False
-        if not same:
-            self.ok = False               # layout changed: this topic goes through the decoder
-            self.blocks, self.logs = [], []
-            return
-        if lay.stamped:
-            stamps = join_ns_array(_view(buf, '<i4')[at + 4], _view(buf, '<u4')[at + 8])
-        else:
-            stamps = logs
-        cols = {c: (np.full(at.size, np.nan) if off < 0 else
-                    _view(buf, '<f8')[at + off])
-                for c, off in self.offsets.items()}
-        self.blocks.append((stamps, logs, cols))
-        self.logs.append(logs)
+        if self.ok and at.size:
+            self.add_words(logs, _take(self.spec, buf, at, lengths))
 
     def finish(self) -> tuple[Int64Array, Int64Array, dict[str, FloatArray]]:
-        """(stamps or log times, log times, columns) in log-time order, ns and SI."""
-        stamps = np.concatenate([b[0] for b in self.blocks])
-        logs = np.concatenate([b[1] for b in self.blocks])
+        """(stamps or log times, log times, columns) in log-time order, ns and SI.
+
+        Each column's blocks are dropped as soon as it is joined (peak memory: the arrays
+        and one column's blocks)."""
+        logs = _join(self.logs)
+        self.logs = [logs]
+        stamps = _join(self.stamps) if self.spec.stamped else logs
+        self.stamps = []
         cols = {}
-        for c in self.offsets:          # one column's blocks at a time beside the result
-            cols[c] = np.concatenate([b[2].pop(c) for b in self.blocks])
-        self.blocks, self.logs = [], [logs]
+        for (name, j), store in zip(self.spec.columns, self.blocks):
+            cols[name] = np.full(logs.size, np.nan) if j < 0 else _join(store)
+        self.blocks = [[] for _ in self.spec.columns]
         if logs.size > 1 and np.any(np.diff(logs) < 0):   # the index reader's order
             order = np.argsort(logs, kind='stable')
             stamps, logs = stamps[order], logs[order]
@@ -254,6 +506,20 @@ class ColumnCollector(RawCollector):
     def counts_ok(self) -> bool:
         """Sequence lengths are checked per block."""
         return True
+
+
+def _join(blocks: list) -> NDArray[Any]:
+    """The blocks end to end, emptying the list (each block freed once copied)."""
+    if len(blocks) == 1:
+        return blocks.pop()
+    out = np.empty(sum(b.size for b in blocks), dtype=blocks[0].dtype)
+    pos = 0
+    blocks.reverse()
+    while blocks:
+        b = blocks.pop()
+        out[pos:pos + b.size] = b
+        pos += b.size
+    return out
 
 
 def read_columnar(files: list[str], wanted: list[str], start_ns: Optional[int],
@@ -296,29 +562,30 @@ def _read_file(src: Source, topics: set[str], start_ns: Optional[int],
     known = np.zeros(1 << 16, dtype=bool)
     known[list(summ.channels)] = True
     plan = chunk_plan(src, ids, start_ns, end_ns)
-    for done, (index, chunk) in enumerate(iter_chunks(src, plan), 1):
+    jobs = [plan[k:k + CHUNKS_PER_JOB] for k in range(0, len(plan), CHUNKS_PER_JOB)]
+    specs: dict[int, _Spec] = {}         # read by the pool threads: set once per channel
+    buffers = _Buffers()
+    fd = src.file.fileno()
+    job = functools.partial(_work, fd, want=ids, known=known, specs=specs, start_ns=start_ns,
+                            end_ns=end_ns, buffers=buffers)
+    for done, (buf, parts, firsts) in enumerate(_results(src, jobs, job), 1):
         if progress is not None:
-            progress(done / len(plan))
-        if not known[chunk.channel].all():
-            raise RecordingError(f'{src.path}: damaged data in an indexed recording (a '
-                                 'message of an unknown channel); recover() copies out what '
-                                 'is readable')
-        keep = np.ones(chunk.channel.size, dtype=bool)
-        if start_ns is not None:
-            keep &= chunk.log_time >= start_ns
-        if end_ns is not None:
-            keep &= chunk.log_time < end_ns
-        order = np.argsort(chunk.channel, kind='stable')
-        order = order[keep[order]]
-        cids, first = np.unique(chunk.channel[order], return_index=True)
-        for cid, sel in zip(cids.tolist(), np.split(order, first[1:])):
-            if cid not in ids:
-                continue
-            at, lengths = chunk.data_start[sel], chunk.data_len[sel]
+            progress(done / len(jobs))
+        # topics are met in the order of their first chunk, then of channel id (as scanned)
+        for cid in sorted(parts, key=lambda c: (firsts[c], c)):
+            at, lengths, logs, words = parts[cid]
             channel = summ.channels[cid]
             col = collectors.get(channel.topic)
             if col is None:
-                first = chunk.buf[at[0]:at[0] + lengths[0]].tobytes()
+                first = buf[at[0]:at[0] + lengths[0]].tobytes()
                 col = collectors[channel.topic] = ColumnCollector(
                     channel.topic, summ.schemas[channel.schema_id].name, first)
-            col.add_block(chunk.buf, at, lengths, chunk.log_time[sel])
+            if col.ok and cid not in specs:
+                specs[cid] = col.spec
+            if words is _UNSET:
+                col.add_block(buf, at, lengths, logs)
+            else:
+                col.add_words(logs, words)
+            if not col.ok:
+                specs.pop(cid, None)
+        buffers.give(buf)

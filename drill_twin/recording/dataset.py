@@ -144,6 +144,18 @@ class Stream:
 
 
 @dataclass
+class StreamSummary(Stream):
+    """A stream described without its samples (the segmented analysis): ``count`` samples,
+    the sampling measured over the whole window; ``t_ns`` and the columns are empty."""
+
+    count: int = 0
+
+    def __len__(self) -> int:
+        """Number of samples in the window."""
+        return self.count
+
+
+@dataclass
 class Recording:
     """The loaded (window of a) recording; times in s count from ``t0_ns``."""
 
@@ -269,6 +281,51 @@ def _warn_list(sink: list[str], message: str) -> None:
     sink.append(message)
 
 
+@dataclass(frozen=True)
+class RecordingWindow:
+    """Where a recording's messages lie (from its index) and the window asked of it."""
+
+    files: list[str]
+    #: first and last log time of the whole recording, ns
+    t_first_ns: int
+    t_last_ns: int
+    #: topics in the files, in order of appearance
+    in_file: list[str]
+    #: per topic in the files: message count over the whole recording
+    counts: dict[str, int]
+    duration_s: float
+    #: the window, s from the first log time (end clipped to the recording)
+    start_s: float
+    end_s: float
+
+
+def recording_window(path: PathLike, start_s: Optional[float] = None,
+                     end_s: Optional[float] = None) -> RecordingWindow:
+    """The files, time span and topic counts of a recording and the window in it, from the
+    index alone (no message is read); errors as :func:`load_recording`."""
+    _check_window(start_s, end_s)
+    path = os.fspath(path)
+    files = resolve_recording(path)
+    infos = [_span(f) for f in files]
+    infos = [i for i in infos if i['start_ns'] is not None and i['message_count']]
+    if not infos:
+        raise AnalysisError(f'{path} holds no messages')
+    t_first = min(int(i['start_ns']) for i in infos)
+    t_last = max(int(i['end_ns']) for i in infos)
+    in_file = list(dict.fromkeys(t for i in infos for t in i['topics']))
+    counts: dict[str, int] = {}
+    for i in infos:
+        for topic, info in i['topics'].items():
+            counts[topic] = counts.get(topic, 0) + int(info.get('count') or 0)
+    duration_s = (t_last - t_first) * 1e-9
+    w0 = 0.0 if start_s is None else float(start_s)
+    w1 = duration_s if end_s is None else min(float(end_s), duration_s)
+    if w1 <= w0 and not (w0 == 0.0 and duration_s == 0.0):
+        raise AnalysisError(f'empty time window: the recording is {duration_s:.3f} s long, '
+                            f'the window starts at {w0:g} s')
+    return RecordingWindow(files, t_first, t_last, in_file, counts, duration_s, w0, w1)
+
+
 def load_recording(path: PathLike, start_s: Optional[float] = None,
                    end_s: Optional[float] = None, *,
                    topics: Optional[Iterable[str]] = None, fast: bool = True,
@@ -323,20 +380,9 @@ def load_recording(path: PathLike, start_s: Optional[float] = None,
     log: list[str] = []
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter('always')
-        files = resolve_recording(path)
-        infos = [_span(f) for f in files]
-        infos = [i for i in infos if i['start_ns'] is not None and i['message_count']]
-        if not infos:
-            raise AnalysisError(f'{path} holds no messages')
-        t_first = min(int(i['start_ns']) for i in infos)
-        t_last = max(int(i['end_ns']) for i in infos)
-        in_file = list(dict.fromkeys(t for i in infos for t in i['topics']))
-        duration_s = (t_last - t_first) * 1e-9
-        w0 = 0.0 if start_s is None else float(start_s)
-        w1 = duration_s if end_s is None else min(float(end_s), duration_s)
-        if w1 <= w0 and not (w0 == 0.0 and duration_s == 0.0):
-            raise AnalysisError(f'empty time window: the recording is {duration_s:.3f} s long, '
-                                f'the window starts at {w0:g} s')
+        win = recording_window(path, start_s, end_s)
+        files, t_first, t_last, in_file = win.files, win.t_first_ns, win.t_last_ns, win.in_file
+        duration_s, w0, w1 = win.duration_s, win.start_s, win.end_s
         start_ns = None if start_s is None else t_first + seconds_to_ns(w0)
         # end is exclusive in iter_messages: keep the last message of the recording
         end_ns = None if end_s is None or end_s > duration_s else t_first + seconds_to_ns(w1)

@@ -11,6 +11,7 @@ import contextlib
 import io
 import os
 import struct
+import threading
 from typing import Any, BinaryIO, Optional
 import zlib
 
@@ -26,6 +27,15 @@ import yaml
 
 from drill_twin.errors import RecordingError
 from drill_twin.recording.format import FOOTER_LEN, MAGIC, PathLike, warn_partial
+
+
+#: Sound summaries parsed lately, by the bytes they were parsed from (the summary section to
+#: the end of the file) and the file size: a load opens a file three times (spans, data,
+#: loss record) and mcap's Python parse of the summary is the costly part of an open. A
+#: changed summary is another key; the entries are shared and must not be modified.
+_SUMMARIES: dict[tuple[int, bytes], Any] = {}
+_SUMMARIES_KEPT = 4
+_SUMMARIES_LOCK = threading.Lock()
 
 
 class Source:
@@ -95,10 +105,15 @@ class Source:
         if not self.data_start <= summary_start <= end:
             return self._damaged(f'its footer points at byte {summary_start}, outside the '
                                  'file')
-        if summary_crc:  # CRC32 of the summary section and the footer up to the CRC
-            self.file.seek(summary_start)
-            if zlib.crc32(self.file.read(self.size - 8 - 4 - summary_start)) != summary_crc:
-                return self._damaged('its summary section fails its CRC')
+        section = os.pread(self.file.fileno(), self.size - summary_start, summary_start)
+        # CRC32 of the summary section and the footer up to the CRC
+        if summary_crc and zlib.crc32(memoryview(section)[:-12]) != summary_crc:
+            return self._damaged('its summary section fails its CRC')
+        key = (self.size, section)            # all that get_summary() reads and parses
+        with _SUMMARIES_LOCK:
+            result = _SUMMARIES.get(key)
+        if result is not None:
+            return result
         try:
             self.file.seek(0)
             reader = SeekingReader(self.file, record_size_limit=self.size)
@@ -110,6 +125,10 @@ class Source:
         for index in result.chunk_indexes:
             if index.chunk_start_offset + index.chunk_length > summary_start:
                 return self._damaged('its chunk index points past the data section')
+        with _SUMMARIES_LOCK:
+            _SUMMARIES[key] = result
+            while len(_SUMMARIES) > _SUMMARIES_KEPT:
+                del _SUMMARIES[next(iter(_SUMMARIES))]
         return result
 
     def _damaged(self, reason: str) -> None:

@@ -2,10 +2,13 @@
 from __future__ import annotations
 
 import json
+import struct
 from typing import Optional
 
 from mcap.data_stream import ReadDataStream
-from mcap.records import Channel, MessageIndex, Metadata, Schema
+from mcap.opcode import Opcode
+from mcap.records import Channel, ChunkIndex, Metadata, Schema
+import numpy as np
 
 from drill_twin.errors import RecordingError
 from drill_twin.recording.format import PathLike
@@ -19,14 +22,55 @@ def _rate(count: int, first: Optional[int], last: Optional[int]) -> Optional[flo
     return (count - 1) / ((last - first) * 1e-9)
 
 
-def _count(stats: dict[int, list], channel_id: int, times) -> None:
-    """Add log times to a channel's [count, first, last]."""
+def _count(stats: dict[int, list], channel_id: int, times, count: Optional[int] = None
+           ) -> None:
+    """Add log times (or ``count`` messages between the two ``times``) to a channel's
+    [count, first, last]."""
     entry = stats.setdefault(channel_id, [0, None, None])
-    entry[0] += len(times)
+    entry[0] += len(times) if count is None else count
     if len(times):
         lo, hi = min(times), max(times)
         entry[1] = lo if entry[1] is None else min(entry[1], lo)
         entry[2] = hi if entry[2] is None else max(entry[2], hi)
+
+
+_INDEX_HEAD = struct.Struct('<BQHI')  # opcode, record length, channel id, records length
+
+
+def _chunk_times(file, index: ChunkIndex, stats: dict[int, list]) -> None:
+    """Count one chunk's messages per channel from its message indexes, read in one go.
+
+    The (log time, offset) pairs are viewed as a numpy array: no Python step per message.
+    Raises ValueError when an index record is not where and what the chunk index says.
+    """
+    if not index.message_index_offsets:
+        return
+    start = min(index.message_index_offsets.values())
+    end = max(index.message_index_offsets.values()) + _INDEX_HEAD.size
+    file.seek(start)
+    block = file.read(max(end, index.chunk_start_offset + index.chunk_length
+                          + index.message_index_length) - start)
+    for channel_id, offset in index.message_index_offsets.items():
+        data, pos = block, offset - start
+        if pos + _INDEX_HEAD.size > len(data):   # not in the block (another layout)
+            file.seek(offset)
+            data, pos = file.read(_INDEX_HEAD.size), 0
+        if len(data) < _INDEX_HEAD.size:
+            raise ValueError(f'message index of channel {channel_id} at byte {offset} is '
+                             'outside the file')
+        opcode, length, channel, size = _INDEX_HEAD.unpack_from(data, pos)
+        if (opcode != Opcode.MESSAGE_INDEX or channel != channel_id or size % 16
+                or length != 6 + size):
+            raise ValueError(f'no message index of channel {channel_id} at byte {offset}')
+        if pos + _INDEX_HEAD.size + size > len(data):
+            file.seek(offset + _INDEX_HEAD.size)
+            data, pos = file.read(size), -_INDEX_HEAD.size
+            if len(data) < size:
+                raise ValueError(f'message index of channel {channel_id} at byte {offset} '
+                                 'is cut off')
+        times = np.frombuffer(data, '<u8', size // 8, pos + _INDEX_HEAD.size)[0::2]
+        if len(times):
+            _count(stats, channel_id, (int(times.min()), int(times.max())), len(times))
 
 
 def _loss(src: Source) -> Optional[dict]:
@@ -38,7 +82,11 @@ def _loss(src: Source) -> Optional[dict]:
         return None
     src.file.seek(found[-1].offset + 9)
     record = Metadata.read(ReadDataStream(src.file))
-    return {topic: json.loads(text) for topic, text in record.metadata.items()}
+    try:
+        return {topic: json.loads(text) for topic, text in record.metadata.items()}
+    except ValueError as exc:
+        raise RecordingError(f'{src.path}: damaged {LOSS_METADATA} metadata record '
+                             f'({exc})') from None
 
 
 def recorded_loss(path: PathLike) -> Optional[dict]:
@@ -93,10 +141,7 @@ def summary(path: PathLike) -> dict:
             try:
                 for index in src.summary.chunk_indexes:
                     compression.add(index.compression or 'none')
-                    for channel_id, offset in index.message_index_offsets.items():
-                        src.file.seek(offset + 9)
-                        index_record = MessageIndex.read(ReadDataStream(src.file))
-                        _count(stats, channel_id, [t for t, _ in index_record.records])
+                    _chunk_times(src.file, index, stats)
             except Exception as exc:
                 raise RecordingError(f'{src.path}: damaged message index ({exc}); recover() '
                                      'rewrites the file') from exc

@@ -5,6 +5,11 @@ metadata, indexed zstd chunks and a ``rosbag2`` metadata record (written at open
 finish); a chunk is flushed once ``flush_interval_s`` old (docs/design.md, recording format).
 A failed write (a full disk) cuts the file back to its last complete record and stops the
 writer: the file then reads back as an unfinished recording up to there.
+
+Two engines write the same bytes: ``direct`` (default), :class:`~drill_twin.recording.
+chunked.ChunkedWriter`, packs each message record straight into the open chunk buffer
+(~1 us per message); ``mcap`` goes through ``mcap.writer.Writer`` (~5 us), kept as the
+reference the tests compare byte for byte and for side-by-side benchmarks.
 """
 from __future__ import annotations
 
@@ -12,11 +17,12 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 import operator
 import os
+import struct
 import threading
 import time
-from typing import Any, Optional
+from typing import Any, Callable, Optional
 
-from mcap.writer import CompressionType, LIBRARY_IDENTIFIER, Writer
+from mcap.writer import LIBRARY_IDENTIFIER
 import mcap_ros2
 import yaml
 
@@ -24,11 +30,13 @@ from drill_twin.contract import msgdefs
 from drill_twin.contract.qos import offers_from_yaml, offers_to_yaml, QosOffer
 from drill_twin.errors import RecordingError
 from drill_twin.recording import cdr
-from drill_twin.recording.format import MSG_OVERHEAD, PathLike, ROSBAG2_METADATA_VERSION
+from drill_twin.recording.chunked import ChunkedWriter, LibraryWriter
+from drill_twin.recording.format import PathLike, ROSBAG2_METADATA_VERSION
 
-_COMPRESSION = {'zstd': CompressionType.ZSTD, 'lz4': CompressionType.LZ4,
-                'none': CompressionType.NONE}
+_COMPRESSION = ('zstd', 'lz4', 'none')
 _U64, _U32 = 2 ** 64, 2 ** 32
+#: MCAP writer implementations (module docstring)
+ENGINES = ('direct', 'mcap')
 #: name of the metadata record holding the recorder's per-topic loss accounting
 LOSS_METADATA = 'drill_twin.loss'
 
@@ -150,6 +158,10 @@ class McapRecorder:
         Written to the ``rosbag2`` metadata record.
     clock : callable
         Monotonic wall clock in s used for ``flush_interval_s`` (for tests).
+    engine : {'direct', 'mcap'}
+        ``direct`` packs records into the chunk buffer itself
+        (:mod:`drill_twin.recording.chunked`); ``mcap`` writes through ``mcap``'s Writer,
+        about 5x the CPU per message. Both write the same bytes.
 
     Raises
     ------
@@ -159,10 +171,13 @@ class McapRecorder:
 
     def __init__(self, path: PathLike, *, overwrite: bool = False, compression: str = 'zstd',
                  chunk_size: int = 1024 * 1024, flush_interval_s: Optional[float] = 1.0,
-                 ros_distro: str = 'jazzy', clock=time.monotonic) -> None:
+                 ros_distro: str = 'jazzy', clock=time.monotonic,
+                 engine: str = 'direct') -> None:
+        if engine not in ENGINES:
+            raise RecordingError(f'engine={engine!r} is not one of {ENGINES}')
         if compression not in _COMPRESSION:
             raise RecordingError(
-                f'compression={compression!r} is not one of {tuple(_COMPRESSION)}')
+                f'compression={compression!r} is not one of {_COMPRESSION}')
         if not isinstance(chunk_size, int) or chunk_size <= 0:
             raise RecordingError(f'chunk_size={chunk_size!r} must be a positive number of bytes')
         if flush_interval_s is not None and not flush_interval_s > 0:
@@ -184,18 +199,13 @@ class McapRecorder:
         self._lock = threading.Lock()
         self._topics: dict[str, _Topic] = {}
         self._schemas: dict[str, int] = {}
-        self._chunk_bytes = 0
         self._chunk_t0: Optional[float] = None
-        self._start_ns: Optional[int] = None
-        self._end_ns = 0
         self._finished = False
         #: why writing stopped (a full disk...), None while the file is sound
         self.error: Optional[str] = None
-        self._saved = 0  # messages in complete chunks on disk
-        # Size-based chunking is done here (so every closed chunk is also flushed to the OS);
-        # the Writer's own threshold is set out of reach.
-        self._writer = Writer(self._stream, chunk_size=2 ** 62,
-                              compression=_COMPRESSION[compression])
+        self._writer = (ChunkedWriter(self._stream, compression) if engine == 'direct'
+                        else LibraryWriter(self._stream, compression))
+        self.engine = engine
         try:
             self._writer.start(profile='ros2', library=f'drill_twin; {LIBRARY_IDENTIFIER} '
                                f'mcap-ros2-support/{mcap_ros2.__version__}')
@@ -279,6 +289,38 @@ class McapRecorder:
             entry = self._entry(topic)
             self._add(entry, data, log_time_ns, publish_time_ns, sequence)
 
+    def raw_writer(self, topic: str) -> Callable[[bytes, int, int, int], None]:
+        """``write_raw`` bound to one registered topic: ``fn(data, log_time_ns,
+        publish_time_ns, sequence)``, the live recorder's per-message call.
+
+        Same checks and errors as :meth:`write_raw` (``data`` must be bytes-like), without
+        the per-call topic lookup.
+        """
+        with self._lock:
+            entry = self._entry(topic)
+        lock, add, channel = self._lock, self._writer.add_message, entry.channel_id
+        chunk_size, interval, clock = self._chunk_size, self._flush_interval, self._clock
+
+        def write(data: bytes, log_time_ns: int, publish_time_ns: int,
+                  sequence: int = 0) -> None:
+            with lock:
+                if self._finished or self.error:
+                    self._check_open()
+                try:
+                    size = add(channel, data, log_time_ns, publish_time_ns, sequence)
+                except (struct.error, TypeError, OverflowError):
+                    self._bad_message(data, log_time_ns, publish_time_ns, sequence)
+                entry.count += 1
+                if size >= chunk_size:
+                    self._flush_chunk()
+                elif interval is not None:
+                    now = clock()
+                    if self._chunk_t0 is None:
+                        self._chunk_t0 = now
+                    elif now - self._chunk_t0 >= interval:
+                        self._flush_chunk()
+        return write
+
     def write(self, topic: str, msg: Any, log_time_ns: int,
               publish_time_ns: Optional[int] = None, sequence: int = 0) -> None:
         """CDR-encode ``msg`` (nested dicts or objects with the fields as attributes).
@@ -316,20 +358,13 @@ class McapRecorder:
 
     def _add(self, entry: _Topic, data: bytes, log_time_ns: int, publish_time_ns: int,
              sequence: int) -> None:
-        if not (type(log_time_ns) is int and 0 <= log_time_ns < _U64):
-            log_time_ns = _int_arg('log_time_ns', log_time_ns, _U64)
-        if not (type(publish_time_ns) is int and 0 <= publish_time_ns < _U64):
-            publish_time_ns = _int_arg('publish_time_ns', publish_time_ns, _U64)
-        if not (type(sequence) is int and 0 <= sequence < _U32):
-            sequence = _int_arg('sequence', sequence, _U32, '')
-        self._writer.add_message(entry.channel_id, log_time_ns, data, publish_time_ns,
-                                 sequence)
+        try:  # the record's struct.pack checks the MCAP ranges (u64 times, u32 sequence)
+            size = self._writer.add_message(entry.channel_id, data, log_time_ns,
+                                            publish_time_ns, sequence)
+        except (struct.error, TypeError, OverflowError):
+            self._bad_message(data, log_time_ns, publish_time_ns, sequence)
         entry.count += 1
-        if self._start_ns is None or log_time_ns < self._start_ns:
-            self._start_ns = log_time_ns
-        self._end_ns = max(self._end_ns, log_time_ns)
-        self._chunk_bytes += len(data) + MSG_OVERHEAD
-        if self._chunk_bytes >= self._chunk_size:
+        if size >= self._chunk_size:
             self._flush_chunk()
         elif self._flush_interval is not None:
             now = self._clock()
@@ -338,21 +373,29 @@ class McapRecorder:
             elif now - self._chunk_t0 >= self._flush_interval:
                 self._flush_chunk()
 
+    @staticmethod
+    def _bad_message(data: Any, log_time_ns: Any, publish_time_ns: Any, sequence: Any) -> None:
+        """Raise the RecordingError that says which field the writer refused."""
+        _int_arg('log_time_ns', log_time_ns, _U64)
+        _int_arg('publish_time_ns', publish_time_ns, _U64)
+        _int_arg('sequence', sequence, _U32, '')
+        raise RecordingError(f'cannot write {type(data).__name__} as a message payload '
+                             '(serialised CDR bytes expected)')
+
     def _flush_chunk(self) -> None:
         try:
-            self._writer.flush()  # closes the chunk, writes its index and the stream
+            self._writer.flush_chunk()  # closes the chunk, writes it and its index
         except OSError as exc:
             self._fail(exc)
-        self._chunk_bytes = 0
         self._chunk_t0 = None
-        self._saved = sum(entry.count for entry in self._topics.values())
 
     def _fail(self, exc: OSError) -> None:
         """Stop writing after an OS error: the file keeps its last complete record."""
         self._finished = True
         self._stream.close()
+        saved = self._writer.message_count  # messages in complete chunks on disk
         self.error = (f'{self.path}: {exc.strerror or exc}; recording stopped with at '
-                      f'least {self._saved} messages ({self._stream.pos / 1e6:.1f} MB) saved '
+                      f'least {saved} messages ({self._stream.pos / 1e6:.1f} MB) saved '
                       'up to the last complete chunk (they read back; '
                       'drill_twin.recording.recover.recover() indexes them)')
         raise RecordingError(self.error) from None
@@ -391,8 +434,8 @@ class McapRecorder:
 
     def _write_bag_metadata(self) -> None:
         count = sum(entry.count for entry in self._topics.values())
-        start = self._start_ns or 0
-        duration = self._end_ns - start if count else 0
+        start = self._writer.start_time if count else 0
+        duration = self._writer.end_time - start if count else 0
         name = os.path.basename(self.path)
         topics = [{
             'topic_metadata': {

@@ -3,14 +3,12 @@
 //
 //   node decode_cdr.mjs < [{"schema": "<ros2msg text>", "payloads": ["<base64>", ...]}, ...]
 //
-// @foxglove/rosmsg parses the schema text (ros2 mode), @foxglove/rosmsg2-serialization's
-// MessageReader decodes each payload. test/test_foxglove.py makes the assertions.
+// ros2msg.mjs: @foxglove/rosmsg parses the schema text (ros2 mode),
+// @foxglove/rosmsg2-serialization's MessageReader decodes each payload.
+// test/test_foxglove.py makes the assertions.
 import { readFileSync } from 'node:fs';
-import { createRequire } from 'node:module';
 
-const require = createRequire(import.meta.url);
-const { parse: parseMessageDefinition } = require('@foxglove/rosmsg');
-const { MessageReader } = require('@foxglove/rosmsg2-serialization');
+import { ros2MessageReader } from './ros2msg.mjs';
 
 function plain(value) {
   if (typeof value === 'bigint') return Number(value);
@@ -26,7 +24,7 @@ function plain(value) {
 
 const channels = JSON.parse(readFileSync(0, 'utf8'));
 const out = channels.map(({ schema, payloads }) => {
-  const reader = new MessageReader(parseMessageDefinition(schema, { ros2: true }));
+  const reader = ros2MessageReader(schema);
   return payloads.map((b64) => plain(reader.readMessage(Buffer.from(b64, 'base64'))));
 });
 process.stdout.write(JSON.stringify(out));

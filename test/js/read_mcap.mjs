@@ -5,20 +5,18 @@
 // The readers are the packages Foxglove's app decodes ROS 2 recordings with: @mcap/core
 // (McapIndexedReader for a file with a summary, McapStreamReader for a linear read),
 // @mcap/support (its zstd/lz4/bz2 decompressors), @foxglove/rosmsg (the `ros2msg` schema
-// parser, in its ros2 mode) and @foxglove/rosmsg2-serialization (the CDR MessageReader).
+// parser, in its ros2 mode) and @foxglove/rosmsg2-serialization (the CDR MessageReader),
+// both through ros2msg.mjs.
 // Every message of every channel is decoded; the output lists, per file, the header, the
 // summary statistics, the `rosbag2` metadata records and, per channel, its schema,
 // encodings, metadata, the number of messages decoded, the decoding errors and the first
 // and last decoded messages. test/test_foreign_readers.py makes the assertions.
 import { readFileSync } from 'node:fs';
-import { createRequire } from 'node:module';
 
 import { McapIndexedReader, McapStreamReader } from '@mcap/core';
 import { loadDecompressHandlers } from '@mcap/support';
 
-const require = createRequire(import.meta.url);
-const { parse: parseMessageDefinition } = require('@foxglove/rosmsg');
-const { MessageReader } = require('@foxglove/rosmsg2-serialization');
+import { ros2MessageReader } from './ros2msg.mjs';
 
 const MAX_ERRORS = 5;
 
@@ -48,9 +46,7 @@ function channelDecoder(channel, schemasById) {
   if (schema.encoding !== 'ros2msg') {
     throw new Error(`channel ${channel.topic}: schema encoding ${schema.encoding}`);
   }
-  const text = new TextDecoder().decode(schema.data);
-  const definitions = parseMessageDefinition(text, { ros2: true });
-  const reader = new MessageReader(definitions);
+  const reader = ros2MessageReader(new TextDecoder().decode(schema.data));
   return { schema, reader };
 }
 
