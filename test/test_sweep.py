@@ -118,3 +118,12 @@ def test_sweep_command_writes_table_and_plots(tmp_path, capsys):
     assert main(['sweep', '--grid', 'speed_rpm=50', '--duration', '20', '--transient',
                  '15', '--out', str(out)]) == 2
     assert 'at least 10 s' in capsys.readouterr().err
+
+
+def test_sweep_out_in_a_missing_directory_is_one_line_exit_2(tmp_path, capsys):
+    out = tmp_path / 'no_such_dir' / 'x.csv'
+    assert main(['sweep', '--grid', 'speed_rpm=50', '--duration', '20', '--transient', '5',
+                 '--out', str(out), '--serial', '--no-progress']) == 2
+    err = capsys.readouterr().err
+    assert err.count('error:') == 1 and 'does not exist' in err and 'no_such_dir' in err
+    assert 'Traceback' not in err and not out.parent.exists()

@@ -1,20 +1,25 @@
 """The report's figures (PNG), in the style of the paper's Figs. 5-8.
 
 Matplotlib's object API on the Agg canvas (no pyplot, whatever ``MPLBACKEND`` says); one
-column or colour per run. Lines over ``MAX_LINE_POINTS`` samples are drawn as their
-min/max envelope; the orbit shows the last ``ORBIT_TAIL_S`` s of the span at full rate.
+column or colour per run. Lines longer than twice the axes' width in pixels are drawn as
+their min/max envelope, one min and one max per pixel column; the orbit shows the last
+``ORBIT_TAIL_S`` s of the span at full rate.
 """
 from __future__ import annotations
 
+import functools
 import math
 from pathlib import Path
-from typing import Any, Optional, Sequence
+import re
+from typing import Any, Callable, Optional, Sequence
 
 from matplotlib.backends.backend_agg import FigureCanvasAgg
-from matplotlib.figure import Figure
+from matplotlib.figure import Figure, SubplotParams
+from matplotlib.ticker import LogFormatterSciNotation
 import numpy as np
 
 from drill_twin.analysis.run import RunAnalysis, Series
+from drill_twin.analysis.split import split_run
 
 #: Longest line drawn as is (samples); longer ones are reduced to a min/max envelope.
 MAX_LINE_POINTS = 6000
@@ -41,9 +46,48 @@ def _envelope(t: np.ndarray, y: np.ndarray, max_points: int = MAX_LINE_POINTS
     return t[idx], y[idx]
 
 
-def new_figure(width: float, height: float) -> Figure:
-    """A figure of ``width`` x ``height`` inches on its own Agg canvas (no pyplot)."""
-    fig = Figure(figsize=(width, height), dpi=DPI, layout='constrained')
+_SUPERSCRIPT = str.maketrans('0123456789-', '⁰¹²³⁴⁵⁶⁷⁸⁹⁻')
+
+
+class _LogFormatter(LogFormatterSciNotation):
+    """Log-axis labels as ``10⁻⁵`` in plain text: matplotlib's own labels are mathtext,
+    whose parser was about half the time of the PSD figure."""
+
+    def __call__(self, x: float, pos: Optional[int] = None) -> str:
+        text = super().__call__(x, pos)
+        m = re.fullmatch(r'\$\\mathdefault\{(?:([0-9.]+)\\times)?10\^\{([-0-9]+)\}\}\$',
+                         text)
+        if m is None:
+            return text
+        return (f'{m[1]}×' if m[1] else '') + '10' + m[2].translate(_SUPERSCRIPT)
+
+
+def _log_y(ax: Any) -> None:
+    """A log y axis labelled by :class:`_LogFormatter`."""
+    ax.set_yscale('log')
+    ax.yaxis.set_major_formatter(_LogFormatter())
+    ax.yaxis.set_minor_formatter(_LogFormatter(labelOnlyBase=False))
+
+
+def new_figure(width: float, height: float, grid: Optional[tuple[int, int]] = None, *,
+               left: float = 0.85, right: float = 0.2, top: float = 0.4, bottom: float = 0.5,
+               hgap: float = 0.15, wgap: float = 0.85) -> Figure:
+    """A figure of ``width`` x ``height`` inches on its own Agg canvas (no pyplot).
+
+    Without ``grid`` the layout is matplotlib's constrained layout; with ``grid`` (rows,
+    columns of the subplots to come) the margins and gaps are fixed, in inches: the
+    constrained layout measures every label once more before the draw, which costs about
+    a third of a figure's time.
+    """
+    if grid is None:
+        fig = Figure(figsize=(width, height), dpi=DPI, layout='constrained')
+    else:
+        rows, cols = grid
+        ax_h = max(height - top - bottom - (rows - 1) * hgap, 0.5) / rows
+        ax_w = max(width - left - right - (cols - 1) * wgap, 0.5) / cols
+        fig = Figure(figsize=(width, height), dpi=DPI, subplotpars=SubplotParams(
+            left=left / width, right=1 - right / width, bottom=bottom / height,
+            top=1 - top / height, hspace=hgap / ax_h, wspace=wgap / ax_w))
     FigureCanvasAgg(fig)
     return fig
 
@@ -53,8 +97,16 @@ def save_png(fig: Figure, path: Path) -> None:
     fig.savefig(path, dpi=DPI, format='png')
 
 
+def _columns(ax: Any) -> int:
+    """Twice the axes' width in pixels: a min and a max per pixel column (at most
+    ``MAX_LINE_POINTS``)."""
+    fig = ax.get_figure()
+    px = ax.get_position().width * fig.get_figwidth() * fig.dpi
+    return int(min(MAX_LINE_POINTS, max(200, 2 * math.ceil(px))))
+
+
 def _line(ax: Any, s: Series, scale: float = 1.0, **kw: Any) -> None:
-    t, y = _envelope(s.t_s, s.y * scale)
+    t, y = _envelope(s.t_s, s.y * scale, _columns(ax))
     ax.plot(t, y, lw=0.7, **kw)
 
 
@@ -73,7 +125,7 @@ _ORBIT_LINES = (
 
 def orbit_figure(runs: Sequence[RunAnalysis], path: Path) -> bool:
     """Rotor-centre orbit in mm inside the clearance circle, one panel per run."""
-    usable = [r for r in runs if 'disp_x' in r.series]
+    usable = [r for r in runs if 'disp_x' in r.series and r.series['disp_x'].ys.size]
     if not usable:
         return False
     fig = new_figure(5.2 * len(runs), 5.6)
@@ -119,7 +171,7 @@ def orbit_figure(runs: Sequence[RunAnalysis], path: Path) -> bool:
 
 
 _HISTORY_ROWS = (
-    ('acceleration (m/s$^2$)', ('accel_x', 'accel_y'), 1.0, None),
+    ('acceleration (m/s²)', ('accel_x', 'accel_y'), 1.0, None),
     ('velocity (mm/s)', ('vel_x', 'vel_y'), 1e3, ('vel_int_x',)),
     ('displacement (mm)', ('disp_x', 'disp_y'), 1e3, ('disp_int_x',)),
     ('shaft torque (N m)', ('torque',), 1.0, None),
@@ -131,7 +183,7 @@ def time_history_figure(runs: Sequence[RunAnalysis], path: Path) -> bool:
     rows = [row for row in _HISTORY_ROWS if any(row[1][0] in r.series for r in runs)]
     if not rows:
         return False
-    fig = new_figure(6.5 * len(runs), 1.9 * len(rows) + 0.6)
+    fig = new_figure(6.5 * len(runs), 1.9 * len(rows) + 0.6, (len(rows), len(runs)))
     axes = fig.subplots(len(rows), len(runs), squeeze=False, sharex='col')
     for j, r in enumerate(runs):
         for i, (ylabel, names, scale, extra) in enumerate(rows):
@@ -168,7 +220,7 @@ def forces_figure(runs: Sequence[RunAnalysis], path: Path) -> bool:
             panels.append(('mud_force', '|mud force| (N), log scale', 'log'))
     if have_contact:
         panels.append(('contact_force', '|contact force| (N)', 'linear'))
-    fig = new_figure(9.0, 2.2 * len(panels) + 0.6)
+    fig = new_figure(9.0, 2.2 * len(panels) + 0.6, (len(panels), 1))
     axes = fig.subplots(len(panels), 1, squeeze=False, sharex=True)[:, 0]
     for ax, (name, ylabel, yscale) in zip(axes, panels):
         for j, r in enumerate(runs):
@@ -181,13 +233,16 @@ def forces_figure(runs: Sequence[RunAnalysis], path: Path) -> bool:
                 label += f': mean {f.mean_n:.3g} N, RMS {f.rms_n:.3g} N'
             if yscale == 'log':
                 floor = float(np.min(s.ys[s.ys > 0])) / 2 if np.any(s.ys > 0) else 1e-6
-                t, y = _envelope(s.t_s[s.span], np.maximum(s.ys, floor))
+                t, y = _envelope(s.t_s[s.span], np.maximum(s.ys, floor), _columns(ax))
                 ax.plot(t, y, lw=0.7, color=RUN_COLOURS[j % 2], label=r.label)
             else:
                 _line(ax, s, 1.0, color=RUN_COLOURS[j % 2], label=label)
             if len(runs) == 1:
                 _shade_skip(ax, r)
-        ax.set_yscale(yscale)
+        if yscale == 'log':
+            _log_y(ax)
+        else:
+            ax.set_yscale(yscale)
         ax.set_ylabel(ylabel, fontsize=8)
         ax.grid(True, lw=0.3)
         if ax.get_legend_handles_labels()[0]:
@@ -199,10 +254,10 @@ def forces_figure(runs: Sequence[RunAnalysis], path: Path) -> bool:
 
 
 _PSD_ROWS = (
-    ('displacement (m$^2$/Hz)', ('disp_x', 'disp_y', 'disp_int_x', 'twin_disp_x')),
-    ('acceleration ((m/s$^2$)$^2$/Hz)', ('accel_x', 'accel_y', 'twin_accel_x')),
-    ('shaft torque ((N m)$^2$/Hz)', ('torque',)),
-    ('|mud force| (N$^2$/Hz)', ('mud_force',)),
+    ('displacement (m²/Hz)', ('disp_x', 'disp_y', 'disp_int_x', 'twin_disp_x')),
+    ('acceleration ((m/s²)²/Hz)', ('accel_x', 'accel_y', 'twin_accel_x')),
+    ('shaft torque ((N m)²/Hz)', ('torque',)),
+    ('|mud force| (N²/Hz)', ('mud_force',)),
 )
 _PSD_STYLE = {
     **{f'{q}_{a}': dict(color=XY_COLOURS[k], label=a) for q in ('disp', 'accel')
@@ -232,7 +287,7 @@ def psd_figure(runs: Sequence[RunAnalysis], path: Path) -> bool:
     if not rows:
         return False
     cutoff = max(r.settings.cutoff_hz for r in runs)
-    fig = new_figure(6.0 * len(runs), 2.3 * len(rows) + 0.6)
+    fig = new_figure(6.0 * len(runs), 2.3 * len(rows) + 0.6, (len(rows), len(runs)), wgap=0.25)
     axes = fig.subplots(len(rows), len(runs), squeeze=False, sharex=True, sharey='row')
     for j, r in enumerate(runs):
         for i, (ylabel, names) in enumerate(rows):
@@ -245,7 +300,8 @@ def psd_figure(runs: Sequence[RunAnalysis], path: Path) -> bool:
                 sel = (f > 0) & (f <= 1.25 * cutoff)
                 if not np.any(p[sel] > 0):
                     continue
-                ax.semilogy(f[sel], np.maximum(p[sel], 1e-300), lw=0.8, **_PSD_STYLE[name])
+                _log_y(ax)
+                ax.plot(f[sel], np.maximum(p[sel], 1e-300), lw=0.8, **_PSD_STYLE[name])
                 top = max(top, float(p[sel].max()))
             if top > 0:
                 ax.set_ylim(top * 1e-9, top * 5)
@@ -285,7 +341,7 @@ def spectrogram_figure(runs: Sequence[RunAnalysis], path: Path) -> bool:
         vmax = float(level.max())
         mesh = ax.pcolormesh(t, f[sel], level, shading='nearest', cmap='viridis',
                              vmin=vmax - 80, vmax=vmax, rasterized=True)
-        fig.colorbar(mesh, ax=ax, label=f'{sg.label} PSD (dB re 1 {sg.unit}$^2$/Hz)')
+        fig.colorbar(mesh, ax=ax, label=f'{sg.label} PSD (dB re 1 {sg.unit}²/Hz)')
         if r.drive_speed is not None:
             td, wd = r.drive_speed
             for k, colour in ((1, 'tab:red'), (2, 'tab:orange')):
@@ -303,23 +359,40 @@ _FIGURES = (('orbit', orbit_figure), ('time_histories', time_history_figure),
             ('forces', forces_figure), ('psd', psd_figure),
             ('spectrogram', spectrogram_figure))
 
+Draw = Callable[[Sequence[RunAnalysis], Path], bool]
 
-def make_figures(out_dir: Path | str, runs: Sequence[RunAnalysis]) -> dict[str, str]:
+
+def _draw(draw: Draw, runs: Sequence[RunAnalysis], target: Path) -> bool:
+    if draw(runs, target):
+        return True
+    if target.exists():
+        target.unlink()   # a stale figure from an earlier run would be misleading
+    return False
+
+
+def make_figures(out_dir: Path | str, runs: Sequence[RunAnalysis], *,
+                 extra: Sequence[tuple[str, Draw]] = (), parallel: bool = False
+                 ) -> dict[str, str]:
     """Draw every figure the runs have data for into ``out_dir``.
+
+    ``extra``: more (key, draw) pairs, drawn after these (``draw(runs, path)`` returns
+    whether it drew). ``parallel``: share the figures with a forked child
+    (:func:`~drill_twin.analysis.split.split_run`: two cores; only where this is the
+    process's only thread), otherwise one after the other; the same files either way.
 
     Returns
     -------
     dict of str to str
         Figure key -> file name (``orbit.png``, ``time_histories.png``, ``forces.png``,
-        ``psd.png`` and, when a run's drive speed varies, ``spectrogram.png``).
+        ``psd.png`` and, when a run's drive speed varies, ``spectrogram.png``), in that
+        order.
     """
     out = Path(out_dir)
-    made = {}
-    for key, draw in _FIGURES:
-        name = f'{key}.png'
-        target = out / name
-        if draw(runs, target):
-            made[key] = name
-        elif target.exists():
-            target.unlink()   # a stale figure from an earlier run would be misleading
-    return made
+    figures = [*_FIGURES, *extra]
+    # jobs at even positions go to the child: time histories and forces there, the orbit
+    # and the PSD here (0.5-0.6 s each side on this machine), then alternately
+    order = [1, 0, *range(2, len(figures))]
+    jobs = [functools.partial(_draw, figures[k][1], runs, out / f'{figures[k][0]}.png')
+            for k in order]
+    drawn = dict(zip(order, split_run(jobs, parallel)))
+    return {key: f'{key}.png' for k, (key, _) in enumerate(figures) if drawn[k]}

@@ -183,7 +183,7 @@ def _orbit(sx: Series, sy: Series, f_sync: Optional[float], settings: AnalysisSe
         contact_fraction, contact_source), (f, p)
 
 
-def _processing(settings: AnalysisSettings, series: dict[str, Series]) -> dict[str, Any]:
+def processing_record(settings: AnalysisSettings, series: dict[str, Series]) -> dict[str, Any]:
     """The ``settings`` entry of a run in ``summary.json``."""
     fs_main = next((series[k].fs for k in ('disp_x', 'accel_x', 'torque') if k in series),
                    next((s.fs for s in series.values()), None))
@@ -214,7 +214,18 @@ def _processing(settings: AnalysisSettings, series: dict[str, Series]) -> dict[s
     }
 
 
-def _default_label(rec: Recording, drive: DriveSummary) -> str:
+def compare_integrated_orbit(orbits: dict[str, Any]) -> None:
+    """With both the measured orbit (truth) and the accelerometer-integrated one, mark the
+    integrated one compared and give its mean-radius error against the truth (in place)."""
+    if 'orbit' in orbits and 'orbit_integrated' in orbits:
+        truth_r = orbits['orbit'].metrics.mean_radius_m
+        oi = orbits['orbit_integrated']
+        orbits['orbit_integrated'] = replace(
+            oi, compared_to_truth=True,
+            mean_radius_error=oi.metrics.mean_radius_m / truth_r - 1.0 if truth_r else None)
+
+
+def default_label(rec: Recording, drive: DriveSummary) -> str:
     name, rpm = os.path.basename(rec.path), drive.mean_rpm
     if rpm is None:
         return name
@@ -305,17 +316,12 @@ def process(recording: Recording, settings: Optional[AnalysisSettings] = None, *
                                      series.get('contact_force'))
             if key == 'orbit':
                 whirl = ws
-    if 'orbit' in orbits and 'orbit_integrated' in orbits:
-        truth_r = orbits['orbit'].metrics.mean_radius_m
-        oi = orbits['orbit_integrated']
-        orbits['orbit_integrated'] = replace(
-            oi, compared_to_truth=True,
-            mean_radius_error=oi.metrics.mean_radius_m / truth_r - 1.0 if truth_r else None)
+    compare_integrated_orbit(orbits)
     window = WindowSummary(rec.window_start_s, rec.window_end_s, rec.window_duration_s, skip,
                            rule, span[0], span[1], span[1] - span[0])
-    return RunAnalysis(label or _default_label(rec, drive), rec, settings, window, drive,
-                       signals, orbits, _forces(series), _processing(settings, series), notes,
-                       series, spectra, whirl, drive_arr,
+    return RunAnalysis(label or default_label(rec, drive), rec, settings, window, drive,
+                       signals, orbits, _forces(series), processing_record(settings, series),
+                       notes, series, spectra, whirl, drive_arr,
                        _spectrogram(series) if varies else None, f_sync, span,
                        estimation_summary(rec, series, span))
 

@@ -11,7 +11,7 @@ from typing import Any, Optional, Sequence
 
 import numpy as np
 
-from drill_twin.analysis.estimation import estimation_figures, estimation_markdown
+from drill_twin.analysis.estimation import estimation_figure, estimation_markdown
 from drill_twin.analysis.figures import make_figures
 from drill_twin.analysis.run import RunAnalysis
 from drill_twin.errors import AnalysisError
@@ -230,7 +230,7 @@ def _markdown(doc: dict[str, Any]) -> str:
 
 
 def write_report(out_dir: os.PathLike | str, runs: Sequence[RunAnalysis], *,
-                 figures: bool = True) -> dict[str, Any]:
+                 figures: bool = True, parallel: bool = False) -> dict[str, Any]:
     """Write the figures, ``summary.json`` and ``report.md`` into ``out_dir``.
 
     Parameters
@@ -241,6 +241,9 @@ def write_report(out_dir: os.PathLike | str, runs: Sequence[RunAnalysis], *,
         One run, or two to compare side by side (first = reference for ratios).
     figures : bool
         Draw the PNG figures (default True).
+    parallel : bool
+        Draw them on two cores, half in a forked child (default False: only where this
+        is the process's only thread, e.g. not in a Dask worker).
 
     Returns
     -------
@@ -262,7 +265,8 @@ def write_report(out_dir: os.PathLike | str, runs: Sequence[RunAnalysis], *,
     except OSError as exc:
         raise AnalysisError(f'cannot create output directory {str(out)!r}: '
                             f'{exc.strerror or exc}') from None
-    figs = {**make_figures(out, runs), **estimation_figures(out, runs)} if figures else {}
+    figs = make_figures(out, runs, extra=(('estimation', estimation_figure),),
+                        parallel=parallel) if figures else {}
     doc = build_summary(runs, figs)
     files = [str(out / f) for f in figs.values()]
     (out / 'summary.json').write_text(json.dumps(doc, indent=2) + '\n')

@@ -6,7 +6,7 @@ The result dataclasses are typed; ``to_json`` gives each one's entry of ``summar
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field, fields
-from typing import Any, Optional
+from typing import Any, Optional, TYPE_CHECKING
 
 import numpy as np
 
@@ -15,9 +15,12 @@ from drill_twin.contract.units import RAD_S_TO_RPM
 from drill_twin.errors import AnalysisError, ConfigError
 from drill_twin.recording.dataset import Recording
 from drill_twin.recording.summary import recorded_loss
-from drill_twin.signals.metrics import SignalStats, SpectrumMetrics, WhirlMetrics
-from drill_twin.signals.orbit import OrbitMetrics
 from drill_twin.signals.validate import MAX_ORDER
+
+if TYPE_CHECKING:   # annotations only: signals.metrics imports scipy.signal (~1 s), which
+    # ``drill-twin analyze`` imports in the background while the recording loads
+    from drill_twin.signals.metrics import SignalStats, SpectrumMetrics, WhirlMetrics
+    from drill_twin.signals.orbit import OrbitMetrics
 
 
 @dataclass(frozen=True)

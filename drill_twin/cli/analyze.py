@@ -4,6 +4,7 @@
 
     drill-twin analyze FILE.mcap --out DIR [--compare OTHER.mcap] [--start S] [--end S]
                        [--skip S] [--cutoff HZ] [--order N] [--clearance M]
+                       [--memory-budget SIZE]
     drill-twin analyze A.mcap B.mcap ... | --campaign DIR --out DIR [--serial | --scheduler
                        ADDR] [--workers N] [--no-progress]
 
@@ -15,12 +16,18 @@ recordings) are a campaign: one report per recording in ``DIR/<name>/`` and the 
 ``DIR/campaign.csv``, run on Dask (:mod:`drill_twin.studies.campaign`). Errors (missing,
 unreadable or non-MCAP file, an empty window, a bad setting) end with one line and exit
 status 2; in a campaign, a failed recording is a row with its error.
+
+``--memory-budget SIZE`` (default 4G): a recording whose in-memory analysis would need more
+(estimated from its index) is analysed in time segments instead
+(:mod:`drill_twin.analysis.streaming`), with a progress bar on stderr; the same
+summary.json within the bounds of docs/design.md (Analysis, "Bounded memory").
 """
 from __future__ import annotations
 
 import argparse
 import math
 from pathlib import Path
+import threading
 
 
 def _seconds(text: str) -> float:
@@ -31,6 +38,14 @@ def _seconds(text: str) -> float:
     if not math.isfinite(v) or v < 0:
         raise argparse.ArgumentTypeError(f'{text!r} must be a time >= 0 s')
     return v
+
+
+def _size(text: str) -> float:
+    from drill_twin.analysis.budget import parse_size
+    try:
+        return parse_size(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -60,6 +75,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument('--clearance', type=positive_float, metavar='M',
                    help='radial clearance for the orbit plot, m (default: configuration, '
                    '0.015)')
+    p.add_argument('--memory-budget', type=_size, metavar='SIZE',
+                   help='RSS the analysis may use, e.g. 2G or 512M (default 4G); a recording '
+                   'that needs more in memory is analysed in time segments (streaming)')
     p.add_argument('--campaign', action='store_true', help='analyse each recording on its '
                    'own (a directory: its .mcap files and bags), with a table of all')
     mode = p.add_mutually_exclusive_group()
@@ -75,6 +93,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 def cmd_analyze(args: argparse.Namespace) -> int:
     """Run the analysis; package errors propagate to ``cli.main`` (exit status 2)."""
+    if not (args.campaign or len(args.file) > 1):   # a campaign analyses in its workers
+        _import_in_background()     # first: the settings' own imports take ~0.3 s
     from drill_twin.analysis.run import AnalysisSettings
     from drill_twin.errors import AnalysisError
 
@@ -91,7 +111,7 @@ def cmd_analyze(args: argparse.Namespace) -> int:
             raise AnalysisError('--compare takes one FILE, not a campaign of recordings')
         return _campaign(args, settings)
     analyze_to_report(args.file + ([args.compare] if args.compare else []), args.out,
-                      settings, args.start, args.end)
+                      settings, args.start, args.end, memory_budget=args.memory_budget)
     return 0
 
 
@@ -114,22 +134,65 @@ def _campaign(args: argparse.Namespace, settings) -> int:
 
 
 def analyze_to_report(paths: list, out, settings, start: float | None = None,
-                      end: float | None = None) -> dict:
+                      end: float | None = None, *, memory_budget: float | None = None
+                      ) -> dict:
     """Analyse recordings side by side into the report directory ``out``; print the summary.
 
     ``settings`` is an :class:`~drill_twin.analysis.run.AnalysisSettings`; ``start`` /
-    ``end`` (s from each recording's start) bound the window. Returns the summary dict.
+    ``end`` (s from each recording's start) bound the window; ``memory_budget`` (bytes,
+    default ``budget.DEFAULT_BUDGET_BYTES``): a recording that would need more in
+    memory is analysed in segments. Returns the summary dict.
     """
-    from drill_twin.analysis.offline import process
-    from drill_twin.analysis.report import format_text_summary, write_report
+    from drill_twin.analysis.budget import DEFAULT_BUDGET_BYTES, plan
     from drill_twin.cli.progress import ProgressBar, warnings_as_lines
     from drill_twin.recording.dataset import load_recording
+    importing = _import_in_background()     # scipy and matplotlib while the data loads
+    budget = DEFAULT_BUDGET_BYTES if memory_budget is None else memory_budget
     runs = []
     with warnings_as_lines('drill-twin analyze'):
         for path in paths:
-            with ProgressBar(100, f'load {Path(path).name}', '%') as bar:
-                rec = load_recording(path, start, end, progress=lambda f: bar.update_to(100 * f))
-            runs.append(process(rec, settings))
-    doc = write_report(out, runs)
+            segment_s = plan(path, budget, start, end, settings)
+            if segment_s is None:
+                with ProgressBar(100, f'load {Path(path).name}', '%') as bar:
+                    rec = load_recording(path, start, end,
+                                         progress=lambda f: bar.update_to(100 * f))
+                importing.join()
+                from drill_twin.analysis.offline import process
+                runs.append(process(rec, settings))
+                continue
+            importing.join()
+            from drill_twin.analysis.streaming import process_streaming
+            with ProgressBar(100, f'analyze {Path(path).name} in {segment_s:g} s segments',
+                             '%') as bar:
+                runs.append(process_streaming(path, settings, start, end, segment_s=segment_s,
+                                              progress=lambda f: bar.update_to(100 * f)))
+    from drill_twin.analysis.report import format_text_summary, write_report
+    doc = write_report(out, runs, parallel=True)    # the thread is done: fork is safe
     print(format_text_summary(doc))
     return doc
+
+
+def _import_analysis() -> None:
+    # Imported for their side effect (sys.modules); an import that fails here fails again,
+    # with its traceback, where the main thread imports the module.
+    try:
+        import drill_twin.analysis.offline  # noqa: F401  (scipy.signal), needed first
+        import drill_twin.analysis.report  # noqa: F401  (figures: matplotlib)
+        import drill_twin.analysis.streaming  # noqa: F401
+    except Exception:       # the main thread's import reports it
+        pass
+
+
+_IMPORTING: list[threading.Thread] = []
+
+
+def _import_in_background() -> threading.Thread:
+    """A thread importing the analysis (scipy.signal, matplotlib: ~1.5 CPU-s) while the
+    main thread plans and loads: the load inflates chunks with the GIL released. Started
+    once per process; later calls return it."""
+    if not _IMPORTING:
+        thread = threading.Thread(target=_import_analysis, name='analyze-imports',
+                                  daemon=True)
+        thread.start()
+        _IMPORTING.append(thread)
+    return _IMPORTING[0]

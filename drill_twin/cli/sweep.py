@@ -4,6 +4,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from drill_twin.errors import ConfigError
+
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
     from drill_twin.cli.options import add_config_options, positive_float
@@ -38,10 +40,20 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=cmd_sweep)
 
 
+def check_out_dir(out: str) -> None:
+    """Refuse ``--out`` whose directory does not exist, before any case runs (ConfigError:
+    one line, exit 2); the directory is not created, as ``simulate --out`` does not."""
+    parent = Path(out).parent
+    if not parent.is_dir():
+        raise ConfigError(f'--out {out!r}: directory {str(parent)!r} does not exist '
+                          f'(create it first)')
+
+
 def cmd_sweep(args: argparse.Namespace) -> int:
     from drill_twin.cli.options import config_from_args
     from drill_twin.cli.progress import ProgressBar
     from drill_twin.studies.sweep import SweepSettings, expand_grid, run_sweep
+    check_out_dir(args.out)
     cfg = config_from_args(args)
     settings = SweepSettings(args.duration, args.transient, args.rate)
     keys, cases = expand_grid(args.grid)

@@ -24,8 +24,9 @@ from drill_twin.contract import DRIVE_JOINT, ROTOR_JOINTS
 from drill_twin.errors import ConfigError, DrillTwinError
 from drill_twin.analysis.live import (AnalysisResult, AnalysisSettings, ERROR, LiveAnalyzer,
                                       OK, PSD_ROWS, settings_specs, WARN)
-from drill_twin.contract.stamps import set_stamp, stamp_to_ns
-from drill_twin.nodes.qos import reliable, STATE_QOS
+from drill_twin.contract.stamps import set_stamp
+from drill_twin.nodes.qos import STATE_QOS, stream_qos
+from drill_twin.nodes.raw import imu_accel, JointValues
 from drill_twin.nodes.runtime import run_nodes
 from drill_twin.nodes.parameters import NodeParameters
 
@@ -99,8 +100,13 @@ class AnalysisNode(Node):
         self.core = LiveAnalyzer(self.settings, labels={
             k: self.resolve_topic_name(v) for k, v in topics.items()})
         self._frames: dict[str, str] = {}
+        #: the last stamp per stream, for a payload too short to carry its own
+        self._last_stamp: dict[str, int] = {}
 
-        out_qos = reliable(500)
+        # the filtered streams come at the accelerometer's rate, in bursts of a block:
+        # the history of every per-sample stream (2 s at the shipped 1 kHz), so a recorder
+        # stalled for 0.5-0.7 s still gets them resent (with 500, fault case b lost some)
+        out_qos = stream_qos(1000.0)
         self._filtered_pubs = {
             'rig_accel': self.create_publisher(Vector3Stamped, 'analysis/accel_filtered',
                                                out_qos),
@@ -112,11 +118,14 @@ class AnalysisNode(Node):
         self._diag_pub = self.create_publisher(DiagnosticArray, '/diagnostics', STATE_QOS)
         self._vec = Vector3Stamped()
         for name in ('rig_accel', 'twin_accel'):
-            self.create_subscription(Imu, topics[name], self._accel_cb(name), SENSOR_SUB_QOS)
+            self.create_subscription(Imu, topics[name], self._accel_cb(name), SENSOR_SUB_QOS,
+                                     raw=True)
         for name in ('truth', 'twin_state'):
             self.create_subscription(JointState, topics[name], self._position_cb(name),
-                                     SENSOR_SUB_QOS)
-        self.create_subscription(JointState, topics['drive'], self._on_drive, SENSOR_SUB_QOS)
+                                     SENSOR_SUB_QOS, raw=True)
+        self._drive_speed = JointValues((DRIVE_JOINT,), 'velocity')
+        self.create_subscription(JointState, topics['drive'], self._on_drive, SENSOR_SUB_QOS,
+                                 raw=True)
         self._timer = self.create_timer(self.settings.period, self.tick)
         self.last_result: AnalysisResult | None = None
         self.get_logger().info(
@@ -142,15 +151,28 @@ class AnalysisNode(Node):
             self.destroy_timer(self._timer)
             self._timer = self.create_timer(self.settings.period, self.tick)
 
+    # The 1 kHz streams are taken raw and read at their CDR offsets (drill_twin.nodes.raw):
+    # a deserialised Imu costs ~18 us per message, its fields read raw 0.6 us.
     def _accel_cb(self, name: str):
         pub = self._filtered_pubs[name]
         add = self.core.add_accel
         vec = self._vec
+        frames: dict[bytes, str] = {}
 
-        def callback(msg: Imu) -> None:
-            acc = msg.linear_acceleration
-            frame = self._frames[name] = msg.header.frame_id
-            out = add(name, stamp_to_ns(msg.header.stamp), acc.x, acc.y)
+        def callback(data: bytes) -> None:
+            fields = imu_accel(data)
+            if fields is None:      # too short to hold the fields: a non-finite sample
+                t_ns, raw_frame, ax, ay = self._last_stamp.get(name, 0), b'', math.nan, math.nan
+            else:
+                t_ns, raw_frame, ax, ay = fields[:4]
+                self._last_stamp[name] = t_ns
+            frame = frames.get(raw_frame)
+            if frame is None:
+                if len(frames) > 8:     # a stream whose frame keeps changing
+                    frames.clear()
+                frame = frames[raw_frame] = raw_frame.decode('utf-8', 'replace')
+            self._frames[name] = frame
+            out = add(name, t_ns, ax, ay)
             if out:
                 vec.header.frame_id = frame
                 for t_ns, y in out:
@@ -162,23 +184,21 @@ class AnalysisNode(Node):
 
     def _position_cb(self, name: str):
         add = self.core.add_position
-        jx, jy = ROTOR_JOINTS[0], ROTOR_JOINTS[1]
+        read = JointValues(ROTOR_JOINTS[:2], 'position')
 
-        def callback(msg: JointState) -> None:
-            try:
-                ix, iy = msg.name.index(jx), msg.name.index(jy)
-                x, y = msg.position[ix], msg.position[iy]
-            except (ValueError, IndexError):
-                x = y = math.nan  # malformed: counted as a non-finite sample
-            add(name, stamp_to_ns(msg.header.stamp), x, y)
+        def callback(data: bytes) -> None:
+            fields = read(data)
+            if fields is None:      # malformed: counted as a non-finite sample
+                fields = self._last_stamp.get(name, 0), (math.nan, math.nan)
+            t_ns, (x, y) = fields
+            self._last_stamp[name] = t_ns
+            add(name, t_ns, x, y)
         return callback
 
-    def _on_drive(self, msg: JointState) -> None:
-        try:
-            speed = msg.velocity[msg.name.index(DRIVE_JOINT)]
-        except (ValueError, IndexError):
-            speed = math.nan
-        self.core.add_drive_speed(stamp_to_ns(msg.header.stamp), speed)
+    def _on_drive(self, data: bytes) -> None:
+        fields = self._drive_speed(data)
+        if fields is not None:
+            self.core.add_drive_speed(fields[0], fields[1][0])
 
     def tick(self) -> AnalysisResult:
         """Analyse the window and publish PSD, metrics and status; returns the result."""

@@ -128,14 +128,7 @@ def orbit_metrics(x: ArrayLike, y: ArrayLike, *, fs: float | None = None,
         consistency = _consistency(theta)
     dx, dy = xa - cx, ya - cy
     cov = np.cov(np.vstack([dx[span], dy[span]]), bias=True)
-    evals, evecs = np.linalg.eigh(cov)                 # ascending
-    evals = np.clip(evals, 0.0, None)
-    semi_minor, semi_major = (math.sqrt(2.0 * v) for v in evals)
-    angle = math.atan2(evecs[1, 1], evecs[0, 1])
-    if angle <= -math.pi / 2:
-        angle += math.pi
-    elif angle > math.pi / 2:
-        angle -= math.pi
+    semi_minor, semi_major, angle = ellipse(cov)
     stationary = float(np.max(np.hypot(dx, dy))) <= stationary_tol_m
     aspect = math.nan if stationary else semi_minor / semi_major
 
@@ -156,6 +149,21 @@ def orbit_metrics(x: ArrayLike, y: ArrayLike, *, fs: float | None = None,
                         float(np.percentile(r, 95)), float(r.max()),
                         float(np.hypot(dx, dy).mean()), semi_major, semi_minor, angle, aspect,
                         direction, freq, consistency, n, duration)
+
+
+def ellipse(cov: np.ndarray) -> tuple[float, float, float]:
+    """Semi-minor and semi-major axes (m) and the major axis' angle (rad, in (-pi/2, pi/2])
+    of the orbit ellipse whose centred 2x2 position covariance is ``cov`` (a circle of
+    radius r has variance r^2/2 per axis: axis = sqrt(2 * eigenvalue))."""
+    evals, evecs = np.linalg.eigh(cov)                 # ascending
+    evals = np.clip(evals, 0.0, None)
+    semi_minor, semi_major = (math.sqrt(2.0 * v) for v in evals)
+    angle = math.atan2(evecs[1, 1], evecs[0, 1])
+    if angle <= -math.pi / 2:
+        angle += math.pi
+    elif angle > math.pi / 2:
+        angle -= math.pi
+    return semi_minor, semi_major, angle
 
 
 def _consistency(theta: np.ndarray) -> float:

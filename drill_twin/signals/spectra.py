@@ -118,9 +118,17 @@ def _welch(arr: np.ndarray, fs: float, nperseg: int | None, noverlap: int | None
            ) -> tuple[FloatArray, FloatArray]:
     n = arr.shape[0]
     nperseg, noverlap = _segments(n, nperseg, noverlap, welch_segments(fs, n)[0], 2)
+    if isinstance(detrend, str) and detrend in ('constant', 'c'):
+        detrend = _demean          # scipy's own 'constant' rule, without its per-call checks
     return signal.welch(arr, fs=fs, window=window, nperseg=nperseg, noverlap=noverlap,
                         detrend=detrend, return_onesided=onesided, scaling='density',
                         axis=0, average='mean')
+
+
+def _demean(segment: np.ndarray) -> np.ndarray:
+    """``scipy.signal.detrend(segment, type='constant')`` (time on the last axis), the same
+    arithmetic: scipy calls it once per Welch segment, and its checks cost ~10x the mean."""
+    return segment - np.mean(segment, axis=-1, keepdims=True)
 
 
 def spectrogram(x: ArrayLike, fs: float, *, nperseg: int | None = None,
