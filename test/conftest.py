@@ -20,6 +20,34 @@ os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
 os.environ.pop('ROS_LOCALHOST_ONLY', None)  # deprecated in Jazzy; conflicts with the above
 
 
+#: what ``nodes.runtime.prepare_middleware`` sets in the environment of the process that
+#: calls it (``drill-twin lab`` and ``replay`` run in-process in tests), as the session
+#: starts
+DDS_VARS = ('ROS_AUTOMATIC_DISCOVERY_RANGE', 'ROS_LOCALHOST_ONLY',
+            'FASTRTPS_DEFAULT_PROFILES_FILE', 'FASTDDS_DEFAULT_PROFILES_FILE')
+DDS_ENVIRONMENT = {v: os.environ.get(v) for v in DDS_VARS}
+
+
+def _restore_dds_environment() -> None:
+    for var, value in DDS_ENVIRONMENT.items():
+        if value is None:
+            os.environ.pop(var, None)
+        else:
+            os.environ[var] = value
+
+
+@pytest.fixture(autouse=True)
+def _dds_environment():
+    """Each test runs in the session's DDS environment (above), and so do the processes
+    it starts: an in-process lab leaves its middleware set-up in os.environ (discovery
+    range SYSTEM_DEFAULT, the package's profile file) -- a test asserting the LOCALHOST
+    range failed after one in the CI run. Restored before the test too, because a module
+    fixture (a lab run shared by a module's tests) is set up before this one."""
+    _restore_dds_environment()
+    yield
+    _restore_dds_environment()
+
+
 def spin_until(executor, predicate: Callable[[], bool], timeout: float,
                slice_s: float = 0.05) -> bool:
     """Spin ``executor`` until ``predicate()`` is true or ``timeout`` s pass; returns it."""
@@ -103,3 +131,24 @@ def lab(ros_context):
         yield lab
     finally:
         lab.close()
+
+
+# -- recordings of the reader tests (test_columnar, test_dataset) ----------------------------
+def simulated_recording(tmp_path_factory, folder: str, duration_s: float,
+                        speed_rpm: float):
+    """A ``drill-twin simulate`` file (every contract topic) of ``duration_s`` at
+    ``speed_rpm``, in a fresh temporary ``folder``: the body of a module ``sim`` fixture."""
+    from drill_twin.cli.main import main
+    path = tmp_path_factory.mktemp(folder) / 'sim.mcap'
+    assert main(['simulate', '--duration', f'{duration_s:g}', '--speed-rpm', f'{speed_rpm:g}',
+                 '--out', str(path), '--no-progress']) == 0
+    return path
+
+
+def load_quietly(*args, **kwargs):
+    """``load_recording(*args, **kwargs)`` with its DatasetWarnings silenced."""
+    import warnings
+    from drill_twin.recording.dataset import DatasetWarning, load_recording
+    with warnings.catch_warnings():
+        warnings.simplefilter('ignore', DatasetWarning)
+        return load_recording(*args, **kwargs)

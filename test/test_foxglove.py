@@ -246,7 +246,8 @@ def test_layout_names_real_topics_and_fields():
     for path in paths:
         topic, _, field = path.partition('.')
         if topic in code:
-            assert re.search(rf'\b{re.sub(r"[[].*", "", field)}: number', code[topic]), path
+            name = re.sub(r'\[.*', '', field)         # an array field: its name
+            assert re.search(rf'\b{name}: number', code[topic]), path
     radius = re.search(r'RADIUS = ([0-9.e-]+);', code['/studio_script/stator']).group(1)
     assert float(radius) == Config().clearance
 

@@ -156,3 +156,30 @@ def test_shutdown_disables_and_publishes_zero(drive_lab):
     lab.spin_for(0.2)
     assert len(probe.states) == n + 1 and probe.states[-1][2] == 0.0  # final, then silent
     assert not drive.controller.enabled
+
+
+def test_a_late_control_tick_makes_up_the_missed_states_a_long_stall_is_counted(drive_lab):
+    """/drive/state keeps its 100 Hz through a process stalled for 0.1 s (the states of
+    the missed periods come late, stamped on the loop's grid, the ramp within its limit);
+    a stall beyond MAX_CATCH_UP periods is skipped and counted instead."""
+    import time
+    from drill_twin.nodes.servo_drive import MAX_CATCH_UP
+    lab, drive, probe = drive_lab
+    assert probe.enable().success
+    probe.command(10.0)
+    assert lab.spin_until(lambda: probe.speed() > 1.0, 3.0)
+    t_stall = probe.states[-1][0]
+    time.sleep(0.1)                 # the executor (and the drive's timer) stalls
+    lab.spin_for(0.3)
+    after = [s for s in probe.states if s[0] >= t_stall]
+    gaps = [(b[0] - a[0]) / 1e6 for a, b in zip(after, after[1:])]
+    assert max(gaps) < 15.0, gaps   # ms: no hole in the 10 ms grid
+    assert drive.periods_caught_up >= 8 and drive.periods_skipped == 0
+    # ... and no more states than periods: a tick's own lateness is not a missed period
+    span_periods = (after[-1][0] - after[0][0]) / 1e7
+    assert len(after) - 1 <= span_periods + 1, (len(after), span_periods, gaps)
+    for (t0, _, w0, _), (t1, _, w1, _) in zip(after, after[1:]):
+        assert (w1 - w0) / ((t1 - t0) / 1e9) <= AMAX * (1 + 1e-6)
+    time.sleep((MAX_CATCH_UP + 15) * 0.01)
+    lab.spin_for(0.2)
+    assert drive.periods_skipped > MAX_CATCH_UP

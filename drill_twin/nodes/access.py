@@ -36,6 +36,9 @@ DRIVE_ENABLE_SERVICE = '/drive/enable'
 #: how long a start-up check watches the graph before it decides that no drive is there, s
 #: (another process appears within 0-3.0 s on one host: Fast DDS announces every 3 s)
 DISCOVERY_WAIT = 4.0
+#: (not shorter with the package's 0.5 s-announcement profile: how soon a running drive
+#: shows up depends on ITS announcement period, which a new process cannot know -- a
+#: drive with Fast DDS's defaults was missed by a 2 s watch every time)
 #: environment variable overriding DISCOVERY_WAIT (s; 0: no start-up check)
 CHECK_ENV = 'DRILL_TWIN_DRIVE_CHECK'
 #: name prefix of the node a starting drive announces itself with
@@ -154,7 +157,9 @@ def check_no_other_drive(node: Node, wait: float = DISCOVERY_WAIT) -> None:
 def check_time() -> float:
     """The start-up check's watch time, s: ``DRILL_TWIN_DRIVE_CHECK`` (0: off) or the default.
 
-    A supervisor that restarts a drive at once and knows its domain holds one drive may set
+    The default is :data:`DISCOVERY_WAIT`. A killed drive is never seen by a new process
+    (a dead participant announces nothing), so a restart always costs this wait; a
+    supervisor that restarts a drive at once and knows its domain holds one drive may set
     0 (the restart then skips the wait).
     """
     text = os.environ.get(CHECK_ENV, '')

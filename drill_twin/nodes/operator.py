@@ -22,6 +22,11 @@ from std_srvs.srv import SetBool
 from drill_twin.model.profile import SpeedProfile
 from drill_twin.nodes.qos import COMMAND_QOS, reliable
 
+#: an unanswered ``drive/enable`` call is dropped and sent again after this long, s: a
+#: drive killed less than a DDS lease ago still looks ready, and a call sent to it (or to
+#: a restarted drive not matched yet) is never answered
+ENABLE_CALL_TIMEOUT = 1.0
+
 
 class OperatorNode(Node):
     """Enable the drive, then command ``profile`` for ``duration`` s (then 0, disable)."""
@@ -38,6 +43,7 @@ class OperatorNode(Node):
         self.done = False
         self.commands_sent = 0
         self._pending = None
+        self._pending_since = 0.0
         self._timer = self.create_timer(1.0 / command_rate, self._tick)
 
     def _tick(self) -> None:
@@ -46,6 +52,12 @@ class OperatorNode(Node):
         if not self.enabled:
             if self._pending is None and self._enable.service_is_ready():
                 self._pending = self._enable.call_async(SetBool.Request(data=True))
+                self._pending_since = time.monotonic()
+            elif self._pending is not None and not self._pending.done() and \
+                    time.monotonic() - self._pending_since > ENABLE_CALL_TIMEOUT:
+                self._pending.cancel()          # unanswered: send it again
+                self._enable.remove_pending_request(self._pending)
+                self._pending = None
             elif self._pending is not None and self._pending.done():
                 result = self._pending.result()
                 self._pending = None

@@ -35,6 +35,18 @@ def stream_qos(rate_hz: float) -> QoSProfile:
     return reliable(min(10000, max(10, int(rate_hz * 2.0))))
 
 
+def recorder_queue_depth(rate_hz: float) -> int:
+    """A recorder's KEEP_LAST depth for per-sample streams at ``rate_hz``: the history they
+    offer (:func:`stream_qos`), at least what they offer at the shipped 1 kHz (2000, the
+    recorder's default).
+
+    A reader queue shorter than its publishers' history loses what a stall of the recorder
+    leaves queued (bench_recorder ``--history``: 0.16 s of queue lost 5-9 % of 50 k msg/s
+    where 1.6 s lost nothing).
+    """
+    return stream_qos(max(1000.0, rate_hz)).depth
+
+
 #: /drive/state, /rig/samples, diagnostics: low-rate, ~0.5 s or more of messages
 STATE_QOS = reliable(50)
 #: /drive/command: a command stream; only the latest matters but none may be lost

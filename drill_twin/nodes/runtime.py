@@ -27,23 +27,66 @@ from rclpy.node import Node
 from rclpy.signals import SignalHandlerOptions
 from rclpy.task import Future
 
-from drill_twin.errors import DrillTwinError
+from drill_twin.errors import ConfigError, DrillTwinError
 
-#: Fast DDS participant profile applied unless the user names one: a participant that
-#: stops announcing (a killed process) leaves every peer's graph after 2 s instead of 20 s
-FASTDDS_PROFILE = """<?xml version="1.0" encoding="UTF-8"?>
+#: Fast DDS profiles applied unless the user names one (:func:`profile_kind` picks). Each:
+#: a participant that stops announcing (a killed process) leaves every peer's graph after
+#: 2 s instead of 20 s. ``loopback`` and ``udp``: UDPv4 alone, no shared memory -- Fast DDS
+#: 2.14's shared-memory transport deadlocks writers and deafens restarted readers after
+#: SIGKILLs (README "Fault injection"; eProsima/Fast-DDS#6484). ``loopback`` is discovery
+#: range LOCALHOST done in the profile: UDPv4 bound to 127.0.0.1, discovery by unicast to
+#: the 32 first participant ports of 127.0.0.1, no multicast; rmw_fastrtps (Jazzy) adds
+#: shared memory to a LOCALHOST participant whatever the profile says, so
+#: :func:`prepare_middleware` runs it as SYSTEM_DEFAULT, which leaves the profile alone.
+#: ``lease``: the transports as rmw and Fast DDS set them.
+_HEAD = """<?xml version="1.0" encoding="UTF-8"?>
 <profiles xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
-  <participant profile_name="drill_twin" is_default_profile="true"><rtps><builtin>
-    <discovery_config>
-      <leaseDuration><sec>2</sec></leaseDuration>
-      <leaseAnnouncement><sec>0</sec><nanosec>500000000</nanosec></leaseAnnouncement>
-    </discovery_config>
-  </builtin></rtps></participant>
+"""
+_UDP = """  <transport_descriptors>
+    <transport_descriptor>
+      <transport_id>drill_twin_udp</transport_id>
+      <type>UDPv4</type>{extra}
+    </transport_descriptor>
+  </transport_descriptors>
+"""
+_LOOPBACK = """
+      <maxInitialPeersRange>32</maxInitialPeersRange>
+      <interfaceWhiteList><address>127.0.0.1</address></interfaceWhiteList>"""
+_PARTICIPANT = """  <participant profile_name="drill_twin" is_default_profile="true">
+  <rtps>{transports}
+    <builtin>
+      <discovery_config>
+        <leaseDuration><sec>2</sec></leaseDuration>
+        <leaseAnnouncement><sec>0</sec><nanosec>500000000</nanosec></leaseAnnouncement>
+      </discovery_config>{locators}
+    </builtin>
+  </rtps>
+  </participant>
 </profiles>
 """
+_USE_UDP = """
+    <userTransports><transport_id>drill_twin_udp</transport_id></userTransports>
+    <useBuiltinTransports>false</useBuiltinTransports>"""
+_LOCAL_DISCOVERY = """
+      <metatrafficUnicastLocatorList><locator><udpv4/></locator></metatrafficUnicastLocatorList>
+      <initialPeersList><locator><udpv4><address>127.0.0.1</address></udpv4></locator>
+      </initialPeersList>"""
+PROFILES = {
+    'loopback': _HEAD + _UDP.format(extra=_LOOPBACK) + _PARTICIPANT.format(
+        transports=_USE_UDP, locators=_LOCAL_DISCOVERY),
+    'udp': _HEAD + _UDP.format(extra='') + _PARTICIPANT.format(
+        transports=_USE_UDP, locators=''),
+    'lease': _HEAD + _PARTICIPANT.format(transports='', locators=''),
+}
+#: the profile of the lab's discovery range (LOCALHOST)
+FASTDDS_PROFILE = PROFILES['loopback']
 PROFILE_VARS = ('FASTRTPS_DEFAULT_PROFILES_FILE', 'FASTDDS_DEFAULT_PROFILES_FILE')
 EXECUTORS = ('events', 'single', 'multi')
 DEFAULT_EXECUTOR = 'events'
+#: environment variable: seconds the main thread may stay inside one call while spinning
+#: before the process exits with status 1 (0: never)
+HANG_ENV = 'DRILL_TWIN_HANG_TIMEOUT'
+DEFAULT_HANG_TIMEOUT = 10.0
 
 
 def prepare_middleware(environ=os.environ) -> None:
@@ -52,7 +95,10 @@ def prepare_middleware(environ=os.environ) -> None:
     With Fast DDS (the default RMW): removes the shared-memory segments of dead processes
     (``fastdds shm clean``, which keeps every segment a live process holds locked), and
     unless the user names a profile file (FASTRTPS_/FASTDDS_DEFAULT_PROFILES_FILE), points
-    FASTRTPS_DEFAULT_PROFILES_FILE at :data:`FASTDDS_PROFILE` (2 s participant lease).
+    FASTRTPS_DEFAULT_PROFILES_FILE at the profile :func:`profile_kind` picks (2 s
+    participant lease; UDPv4 instead of shared memory). For ``loopback`` under discovery
+    range LOCALHOST it sets ``ROS_AUTOMATIC_DISCOVERY_RANGE=SYSTEM_DEFAULT`` (and drops
+    ``ROS_LOCALHOST_ONLY``): the profile keeps discovery and traffic on 127.0.0.1 itself.
     Set ``DRILL_TWIN_DDS_SETUP=0`` to leave the middleware as configured.
     """
     if environ.get('DRILL_TWIN_DDS_SETUP', '1') == '0' or \
@@ -65,16 +111,120 @@ def prepare_middleware(environ=os.environ) -> None:
                            stderr=subprocess.DEVNULL, timeout=10, check=False)
         except (OSError, subprocess.TimeoutExpired):
             pass
-    if not any(environ.get(v) for v in PROFILE_VARS):
-        path = Path(tempfile.gettempdir()) / f'drill_twin_fastdds_{os.getuid()}.xml'
-        try:
-            if not path.exists() or path.read_text() != FASTDDS_PROFILE:
-                tmp = path.with_suffix(f'.{os.getpid()}')
-                tmp.write_text(FASTDDS_PROFILE)
-                tmp.replace(path)
-        except OSError:
-            return
-        environ[PROFILE_VARS[0]] = str(path)
+    if any(environ.get(v) for v in PROFILE_VARS):
+        return
+    kind = profile_kind(environ)
+    path = profile_path(environ)
+    try:
+        if not path.exists() or path.read_text() != PROFILES[kind]:
+            tmp = path.with_suffix(f'.{os.getpid()}')
+            tmp.write_text(PROFILES[kind])
+            tmp.replace(path)
+    except OSError:
+        return
+    environ[PROFILE_VARS[0]] = str(path)
+    if kind == 'loopback' and discovery_range(environ) == 'LOCALHOST':
+        environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'SYSTEM_DEFAULT'
+        environ.pop('ROS_LOCALHOST_ONLY', None)
+
+
+def discovery_range(environ=os.environ) -> str:
+    """rmw's discovery range: ``ROS_AUTOMATIC_DISCOVERY_RANGE``, else LOCALHOST when the
+    deprecated ``ROS_LOCALHOST_ONLY=1``, else SUBNET (upper case)."""
+    scope = environ.get('ROS_AUTOMATIC_DISCOVERY_RANGE', '').strip().upper()
+    if scope:
+        return scope
+    return 'LOCALHOST' if environ.get('ROS_LOCALHOST_ONLY') == '1' else 'SUBNET'
+
+
+def profile_kind(environ=os.environ) -> str:
+    """Which of :data:`PROFILES` suits the environment: 'loopback', 'udp' or 'lease'.
+
+    'lease' when ``FASTDDS_BUILTIN_TRANSPORTS`` is set (the user chose the transports) or
+    LOCALHOST comes with ``ROS_STATIC_PEERS`` (peers that may be other hosts, which the
+    loopback profile cannot reach: rmw's LOCALHOST, shared memory included, stays);
+    'loopback' for LOCALHOST and OFF; 'udp' for SUBNET and SYSTEM_DEFAULT.
+
+    >>> profile_kind({'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST'})
+    'loopback'
+    >>> profile_kind({'ROS_AUTOMATIC_DISCOVERY_RANGE': 'SUBNET'})
+    'udp'
+    >>> profile_kind({'ROS_LOCALHOST_ONLY': '1', 'ROS_STATIC_PEERS': 'rig-pc'})
+    'lease'
+    """
+    scope = discovery_range(environ)
+    if environ.get('FASTDDS_BUILTIN_TRANSPORTS') or \
+            scope == 'LOCALHOST' and environ.get('ROS_STATIC_PEERS', '').strip():
+        return 'lease'
+    return 'loopback' if scope in ('LOCALHOST', 'OFF') else 'udp'
+
+
+def profile_path(environ=os.environ) -> Path:
+    """Where :func:`prepare_middleware` writes the profile (one file per user and kind)."""
+    return Path(tempfile.gettempdir()) / \
+        f'drill_twin_fastdds_{os.getuid()}_{profile_kind(environ)}.xml'
+
+
+def hang_timeout(environ=os.environ) -> float:
+    """``DRILL_TWIN_HANG_TIMEOUT`` in s (default 10; 0: no watchdog), checked."""
+    text = environ.get(HANG_ENV, '')
+    if not text:
+        return DEFAULT_HANG_TIMEOUT
+    try:
+        value = float(text)
+    except ValueError:
+        value = float('nan')
+    if not 0.0 <= value <= 3600.0:
+        raise ConfigError(f'{HANG_ENV}={text!r} is invalid: allowed [0, 3600] s (0: off)')
+    return value
+
+
+def watch_for_hang(prog: str, timeout: float, done: threading.Event,
+                   beats: list[int]) -> None:
+    """Exit the process (status 1) when the main thread stays in one call for ``timeout`` s.
+
+    A live writer of Fast DDS 2.14 can block for ever in its shared-memory transport
+    (``SharedMemManager::Port::regenerate_port`` waiting on an interprocess mutex) after a
+    reader's process was SIGKILLed (eProsima/Fast-DDS#6484); the node then publishes
+    nothing, answers no signal and vanishes from new peers' graphs. Exiting lets the
+    supervisor restart it. Progress is a spin slice ending (``beats[0]`` counts them) or
+    the main thread using CPU time: a hung thread shows neither for ``timeout`` s (it
+    sleeps on a lock); a saturated one, whose slices may not end for many seconds at load
+    30, keeps using CPU. A stopped process (SIGSTOP) restarts the count. Runs in a daemon
+    thread until ``done`` is set.
+    """
+    if timeout <= 0.0:
+        return
+    main_id = threading.main_thread().ident
+    try:
+        cpu_clock = time.pthread_getcpuclockid(main_id)
+    except (AttributeError, OSError):   # not on Linux: slices only
+        cpu_clock = None
+
+    def watch() -> None:
+        period = min(1.0, timeout / 4)
+        last, since = None, time.monotonic()
+        checked = since
+        while not done.wait(period):
+            frame = sys._current_frames().get(main_id)
+            where = (beats[0], None if cpu_clock is None else
+                     time.clock_gettime_ns(cpu_clock))
+            now = time.monotonic()
+            paused = now - checked > 3 * period    # the process was stopped (SIGSTOP)
+            checked = now
+            if where != last or paused:
+                last, since = where, now
+            elif now - since >= timeout and frame is not None:
+                code = frame.f_code
+                print(f'{prog}: the main thread has been inside one call for {timeout:g} s '
+                      f'without using CPU ({code.co_name}, {code.co_filename}:'
+                      f'{frame.f_lineno}): hung (a Fast '
+                      'DDS shared-memory deadlock after a peer was killed?); exiting with '
+                      f'status 1 for the supervisor to restart it ({HANG_ENV}=0: never)',
+                      file=sys.stderr, flush=True)
+                os._exit(1)
+            del frame
+    threading.Thread(target=watch, name='hang-watchdog', daemon=True).start()
 
 
 def make_executor(kind: str, context=None):
@@ -147,7 +297,9 @@ def run_nodes(factories: Sequence[Callable[[], Node]], args: list[str] | None = 
     the nodes. Exit status: 0 after a signal or external shutdown; 2 for start-up errors
     (a parameter out of range, ...: one line on stderr); 1 after an exception in a
     callback (traceback on stderr: the software state is suspect, so the process does not
-    carry on, it stops the drive and reports failure to whatever supervises it).
+    carry on, it stops the drive and reports failure to whatever supervises it), and at
+    once (``os._exit``) when the main thread hangs in one call while spinning
+    (:func:`watch_for_hang`).
     """
     argv = list(sys.argv if args is None else args)
     ros_free = rclpy.utilities.remove_ros_args(argv)
@@ -167,8 +319,10 @@ def run_nodes(factories: Sequence[Callable[[], Node]], args: list[str] | None = 
     nodes: list[Node] = []
     executor = None
     rc = 0
+    watched = threading.Event()
     try:
         try:
+            hang_s = hang_timeout()
             for factory in factories:
                 nodes.append(factory())
             executor = make_executor(opts.executor)
@@ -179,7 +333,13 @@ def run_nodes(factories: Sequence[Callable[[], Node]], args: list[str] | None = 
             print(f'{prog}: {exc}', file=sys.stderr)
             rc = 2
         else:
-            spin_until(executor, lambda: stop.is_set() or bool(until and until()), slice_s=0.2)
+            beats = [0]
+
+            def ended() -> bool:        # between slices: progress for the hang watchdog
+                beats[0] += 1
+                return stop.is_set() or bool(until and until())
+            watch_for_hang(prog, hang_s, watched, beats)
+            spin_until(executor, ended, slice_s=0.2)
     except ExternalShutdownException:
         pass
     except Exception:  # noqa: BLE001 - a failed callback: stop safely, report, exit 1
@@ -188,6 +348,7 @@ def run_nodes(factories: Sequence[Callable[[], Node]], args: list[str] | None = 
         rc = 1
     finally:
         stop.set()
+        watched.set()      # the spin is over: a long close (a recorder's index) is no hang
         stop_nodes(nodes, abort)
         close_nodes(nodes, executor)
         rclpy.try_shutdown()

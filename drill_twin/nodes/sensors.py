@@ -95,6 +95,8 @@ class AccelerometerNode(_DaqNode):
         super().__init__('accelerometer', **kwargs)
         self._writer = TopicWriter(self, '/rig/accel', stream_qos(self.cfg.sensors.rate),
                                    ('ax', 'ay'))
+        self.get_logger().info(f'accelerometer at {self.cfg.sensors.rate:g} Hz: rig/samples '
+                               '-> /rig/accel')
 
     def make_sensor(self) -> Accelerometer:
         return Accelerometer(self.cfg.sensors)
@@ -126,6 +128,8 @@ class StrainGaugeNode(_DaqNode):
         super().__init__('strain_gauge', **kwargs)
         self._writer = TopicWriter(self, '/rig/torque', stream_qos(self.cfg.sensors.rate),
                                    ('tz',))
+        self.get_logger().info(f'strain gauge at {self.cfg.sensors.rate:g} Hz: rig/samples '
+                               '-> /rig/torque')
 
     def make_sensor(self) -> StrainGauge:
         return StrainGauge(self.cfg.sensors)

@@ -17,6 +17,10 @@ Safety behaviour, in one place:
   is the hazard), so commanders re-send their setpoint (the lab's operator at 10 Hz;
   ``ros2 topic pub`` at 1 Hz, which 3 s tolerates with two losses); 0 switches it off;
 * the e-stop latches until ``drive/reset``; reset leaves the drive disabled;
+* the control loop keeps ``publish_rate`` on a loaded machine: its states are stamped on a
+  fixed grid, and a tick that comes late by whole periods steps and publishes the missed
+  periods' states first (at most ``MAX_CATCH_UP``); a longer stall is skipped, logged and
+  counted (``periods_skipped``);
 * commands, enable and reset only from ``allowed_commanders`` (the e-stop from anyone unless
   ``estop_open_to_all`` is false), refusals counted per sender; ``main`` refuses to start
   beside another drive on the domain (:mod:`drill_twin.nodes.access`);
@@ -42,13 +46,20 @@ from drill_twin.model.drive import DriveController
 from drill_twin.errors import CommandRejected
 from drill_twin.nodes.access import CommandGate, refuse_second_drive
 from drill_twin.nodes.messages import TopicWriter, sample_columns
-from drill_twin.nodes.qos import COMMAND_QOS, STATE_QOS
+from drill_twin.nodes.qos import COMMAND_QOS, STATE_QOS, reliable
 from drill_twin.nodes.runtime import run_nodes
 from drill_twin.nodes.parameters import NodeParameters
 
 #: the effort falls back to 0 when the rig's sample bus is older than this
 EFFORT_TIMEOUT_NS = 500_000_000
 DRIVE_KEYS = ('drive.max_speed', 'drive.max_acceleration', 'drive.time_constant')
+#: /drive/state's publisher keeps 2 s of states (as the sample streams, nodes/qos.py): a
+#: recorder in another process that a loaded machine stalls for 0.5 s (STATE_QOS's depth
+#: at 100 Hz) lost resends in bench/bench_lab.py --sweep
+STATE_PUB_QOS = reliable(200)
+#: the most missed state periods a late control-loop tick makes up for (0.25 s at 100 Hz);
+#: a stall longer than that is skipped (counted in ``periods_skipped``, logged)
+MAX_CATCH_UP = 25
 #: default command watchdog, s (see the module docstring)
 WATCHDOG_DEFAULT = 3.0
 DRIVE_EXTRAS = {
@@ -120,7 +131,11 @@ class ServoDriveNode(Node):
         self._effort_ns = 0
         self._last_ns: int | None = None
         self._watchdog_reported = False
-        self._state = TopicWriter(self, '/drive/state', STATE_QOS, ('phi', 'omega', 'effort'))
+        self._next_ns: int | None = None   # the control loop's next state stamp
+        self.periods_caught_up = 0   # states published late for a tick that came late
+        self.periods_skipped = 0     # states never published: stalls beyond MAX_CATCH_UP
+        self._state = TopicWriter(self, '/drive/state', STATE_PUB_QOS,
+                                  ('phi', 'omega', 'effort'))
         self.create_subscription(Float64, 'drive/command', self._on_command, COMMAND_QOS)
         self.create_subscription(Float64MultiArray, 'rig/samples', self._on_samples,
                                  STATE_QOS)
@@ -218,15 +233,44 @@ class ServoDriveNode(Node):
         return response
 
     def _tick(self) -> None:
+        """One control period: step the drive and publish its state, on a fixed grid.
+
+        The states are stamped on the loop's grid (one ``publish_rate`` period apart, its
+        phase the earliest tick seen): a tick late by whole periods (the process did not get
+        the CPU in time) steps and publishes the periods it missed first -- up to
+        ``MAX_CATCH_UP``; a longer stall is skipped, counted and logged -- and a second
+        call within the same period (EventsExecutor's timers make up a late one
+        themselves) publishes nothing. No stamp is ahead of the node clock.
+        """
         now = self.get_clock().now().nanoseconds
-        dt = 0.0 if self._last_ns is None else max(0.0, (now - self._last_ns) / 1e9)
-        self._last_ns = now
-        phi, omega = self.controller.step(dt)
+        period_ns = int(1e9 / self.params['publish_rate'])
+        due = self._next_ns
+        if due is not None and now + period_ns // 2 < due and \
+                (self._last_ns is None or now >= self._last_ns):
+            return                      # this period's state is out already
+        if due is None or (self._last_ns is not None and now < self._last_ns):
+            stamps = [now]              # the first tick, or the clock went back (sim time)
+        elif now - due > MAX_CATCH_UP * period_ns:
+            skipped = (now - due) // period_ns
+            self.periods_skipped += skipped
+            self.get_logger().warning(
+                f'drive loop stalled for {(now - due) / 1e9 + period_ns / 1e9:.3f} s: '
+                f'{skipped} state periods skipped ({self.periods_skipped} so far)',
+                throttle_duration_sec=1.0)
+            stamps = [now]
+        else:
+            start = min(due, now)       # a tick up to half a period early moves the grid
+            stamps = [start + k * period_ns for k in range((now - start) // period_ns + 1)]
+            self.periods_caught_up += len(stamps) - 1
+        for t in stamps:
+            dt = 0.0 if self._last_ns is None else max(0.0, (t - self._last_ns) / 1e9)
+            self._last_ns = t
+            self._publish(t, *self.controller.step(dt))
+        self._next_ns = stamps[-1] + period_ns
         if self.controller.watchdog_tripped and not self._watchdog_reported:
             self.get_logger().warning(
                 f'no command for {self.controller.watchdog_timeout:g} s: watchdog -> 0 rad/s')
         self._watchdog_reported = self.controller.watchdog_tripped
-        self._publish(now, phi, omega)
 
     def _publish(self, t_ns: int, phi: float, omega: float) -> None:
         """Publish the drive state; the effort is 0 once the rig's bus is stale."""
@@ -279,6 +323,14 @@ class ServoDriveNode(Node):
             self.get_logger().error(f'controlled stop failed ({exc!r}): halting the drive')
             return False
         return True
+
+    def wait_state_delivered(self, timeout: float) -> bool:
+        """Wait up to ``timeout`` s until every reliable subscriber (a recorder in another
+        process) acknowledged the published states; True if all did."""
+        try:
+            return bool(self._state.publisher.wait_for_all_acked(Duration(seconds=timeout)))
+        except Exception:  # noqa: BLE001 - best effort during shutdown
+            return False
 
     def close(self) -> None:
         """Shutdown: disable, halt the motor if it still turns, publish zero (idempotent).
