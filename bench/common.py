@@ -37,6 +37,11 @@ def timed(fn: Callable[[], Any]) -> tuple[Any, float]:
     return out, time.perf_counter() - t0
 
 
+def load_average(n: int = 3) -> str:
+    """The first ``n`` load averages (1, 5, 15 min), as the scripts print them."""
+    return ' '.join(f'{x:.2f}' for x in os.getloadavg()[:n])
+
+
 def median_time(fn: Callable[[], Any], repeats: int) -> float:
     """Median wall time of ``repeats`` calls of ``fn``, s."""
     return statistics.median(timed(fn)[1] for _ in range(repeats))

@@ -61,8 +61,9 @@ def drive_sigterm(bench: FaultBench) -> None:
     ramp_acc = max((abs(b[1] - a[1]) / ((b[0] - a[0]) / NS)
                     for a, b in zip(after, after[1:-1]) if b[0] > a[0]), default=0.0)
     # ramp, plus up to 0.5 s waiting for the final zero state to be acknowledged,
-    # plus 1 s of process start-up/shutdown slack
-    stop_bound = abs(v_before or 0.0) / bench.max_acc + 1.5
+    # plus 2 s for the process to shut down (the issue's stop bound: stop time + 2 s;
+    # 1 s was a speed figure: 3.06 s for a 1.05 s ramp at load 15)
+    stop_bound = abs(v_before or 0.0) / bench.max_acc + 2.5
     perf = bench.wait_perf(t_exit + int((bench.drive_timeout + 1.0) * NS))
     held = bench.perf_text(perf)
     tail = ', '.join(f'{d[1]:.6g}' for d in after[-3:])
@@ -165,6 +166,12 @@ def case_e(bench: FaultBench) -> None:
     ramp = abs(v_end - TARGET2) / bench.max_acc + 5 * bench.tau + 0.5
     t_follow = probe.wait_speed(TARGET2, 0.01, ramp + 5.0, after_ns=t1)
     follow = None if t_follow is None else (t_follow - t1) / NS
+    # The drive's reliable queue (COMMAND_QOS) still holds flood commands at t1, valid ones
+    # among them, and follows them in order before the next one: the bound is the speed
+    # path it actually travelled after t1 at max_acceleration (a drive that stalls or
+    # ramps slower than its limit still fails), not just the straight ramp from v_end.
+    path = travelled(probe.drive, v_end, t1, t_follow)
+    ramp = max(ramp, path / bench.max_acc + 5 * bench.tau + 0.5)
     r1 = refusal_marker(bench)
     heard = len(cmd_log.recv) - n_cmd0
     rejected = None if r0 is None or r1 is None else r1 - r0 - 1
@@ -218,9 +225,18 @@ def case_e(bench: FaultBench) -> None:
               f'paced 500/s: {paced_rejected} of {paced_invalid}',
               paced_rejected == paced_invalid and (rejected or 0) <= invalid, note)
     bench.add('e', 'flood: next valid command followed',
-              f'<= {ramp:.2f} s (ramp + 5 tau + 0.5)',
+              f'<= {ramp:.2f} s (path / max acc + 5 tau + 0.5)',
               '-' if follow is None else f'{follow:.2f} s to {TARGET2} rad/s',
               follow is not None and follow <= ramp)
+
+
+def travelled(drive: list, v_start: float, t0_ns: int, t1_ns: Optional[int]) -> float:
+    """Total variation of /drive/state's speed from ``v_start`` over the states in
+    ``[t0_ns, t1_ns]`` (receive stamps), rad/s."""
+    if t1_ns is None:
+        return 0.0
+    speeds = [v_start] + [d[1] for d in drive if t0_ns <= d[3] <= t1_ns]
+    return sum(abs(b - a) for a, b in zip(speeds, speeds[1:]))
 
 
 def command_depth() -> int:

@@ -73,16 +73,23 @@ def case_a(bench: FaultBench) -> None:
     t1 = time.time_ns()
     info, missing = state.get('info'), state.get('missing', wanted)
     n = info['message_count'] if info else 0
+    # a topic nobody received meanwhile had a silent publisher (an overloaded twin): that
+    # is no fault of the recorder's, and is reported as such
+    silent = [t_ for t_ in missing if not bench.probe.logs[t_].count(t0, t1)]
+    unmatched = [t_ for t_ in missing if t_ not in silent]
     print(f'  restarted recorder: {n} messages on disk {(t1 - t0) / NS:.2f} s after its '
-          f'start; topics without a message: {missing or "none"}; the script\'s '
-          f'/drive/command writer is matched with {bench.cmd_matched} reader(s) '
-          f'(a SIGKILLed reader counts until its DDS lease expires)')
-    bench.add('a', 'recorder restarted to a new file', 'records every topic again (8 s)',
+          f'start; topics without a message: {missing or "none"} ({len(silent)} silent for '
+          "the script too); the script's /drive/command writer is matched with "
+          f'{bench.cmd_matched} reader(s) (a SIGKILLed reader counts until its DDS lease '
+          'expires)')
+    bench.add('a', 'recorder restarted to a new file', 'records every live topic again (8 s)',
               f'{len(wanted) - len(missing)}/{len(wanted)} topics, {n} msgs on disk '
-              f'{(t1 - t0) / NS:.1f} s after start', ok and n > 0,
-              '' if ok else f'nothing recorded on {", ".join(missing)}: the restarted '
-              'recorder is not matched by those publishers (Fast DDS SHM port of the '
-              'SIGKILLed process)')
+              f'{(t1 - t0) / NS:.1f} s after start'
+              + (f'; silent for the script too: {", ".join(silent)}' if silent else ''),
+              (ok or not unmatched) and n > 0,
+              '' if not unmatched else f'nothing recorded on {", ".join(unmatched)}, which '
+              'the script received meanwhile: the restarted recorder is not matched by '
+              'those publishers')
 
 
 def print_per_topic(c: dict, only_lost: bool = False) -> None:

@@ -32,7 +32,11 @@ def run(bench: FaultBench) -> int:
     online = [c for c in ONLINE if c in bench.args.cases]
     try:
         if online:
-            bench.start_lab()
+            try:
+                bench.start_lab()
+            except RuntimeError as exc:     # a result too: no case can run
+                bench.add('-', 'lab start', 'every node publishing', str(exc)[:300], False)
+                online = []
             for case in online:
                 try:
                     ONLINE[case](bench)
@@ -73,8 +77,9 @@ def parse_args(argv: Optional[list[str]]) -> argparse.Namespace:
                    help='case r: SIGKILL + restart each node N times (adds r to --cases; '
                    'default 3 when r is given without it)')
     p.add_argument('--wait-dead-server', action='store_true',
-                   help='case r: restart the drive only once its killed server left the '
-                   'graph (as a supervisor with a restart delay would)')
+                   help='case r: restart the drive every time only once its killed server '
+                   'left the graph (as a supervisor with a restart delay would; default: '
+                   'every second restart)')
     p.add_argument('--restart-nodes', default=','.join(RESTART_NODES),
                    help='case r: comma-separated nodes (default: %(default)s)')
     p.add_argument('--domain-id', type=int, default=None,
@@ -83,6 +88,11 @@ def parse_args(argv: Optional[list[str]]) -> argparse.Namespace:
     p.add_argument('--bin-dir', default=str(Path(sys.executable).parent),
                    help="directory of the executables (default: the interpreter's)")
     p.add_argument('--keep', action='store_true', help='keep the work directory')
+    p.add_argument('--discovery-range', default='LOCALHOST',
+                   choices=('LOCALHOST', 'SUBNET', 'SYSTEM_DEFAULT'),
+                   help='ROS_AUTOMATIC_DISCOVERY_RANGE (default: %(default)s; rmw_fastrtps '
+                   'adds the shared-memory transport under LOCALHOST whatever '
+                   '--fastdds-transports says)')
     p.add_argument('--fastdds-transports', metavar='KIND',
                    help='FASTDDS_BUILTIN_TRANSPORTS for every process (e.g. UDPv4; '
                    'default: as in the environment)')
@@ -113,7 +123,7 @@ def main(argv: Optional[list[str]] = None) -> int:
     args = parse_args(argv)
     domain = args.domain_id if args.domain_id is not None else 100 + os.getpid() % 100
     env = dict(os.environ, ROS_DOMAIN_ID=str(domain),
-               ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST', PYTHONUNBUFFERED='1',
+               ROS_AUTOMATIC_DISCOVERY_RANGE=args.discovery_range, PYTHONUNBUFFERED='1',
                RCUTILS_LOGGING_BUFFERED_STREAM='0', RCUTILS_COLORIZED_OUTPUT='0')
     env.pop('ROS_STATIC_PEERS', None)
     if args.fastdds_transports:

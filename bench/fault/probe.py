@@ -155,7 +155,10 @@ class Probe:
     def _on_perf(self, topic: str, now: int, raw: bytes) -> None:
         m = self._deser(raw, self.types[topic])
         if m.status:
-            self.perf[topic.split('/')[1]].append((now, status_values(m.status[0])))
+            values = status_values(m.status[0])
+            # when the node made the report (the probe may handle it much later under load)
+            values['_stamp_ns'] = m.header.stamp.sec * NS + m.header.stamp.nanosec
+            self.perf[topic.split('/')[1]].append((now, values))
 
     def _on_diag(self, topic: str, now: int, raw: bytes) -> None:
         m = self._deser(raw, self.types[topic])
@@ -176,19 +179,29 @@ class Probe:
 
         Retried every second: after a SIGKILL the dead server stays in the graph until
         its DDS lease expires, and a request sent before the new server is matched is
-        never answered.
+        never answered. A refusal naming ``allowed_commanders`` is retried too (a drive
+        that just started may not name the operator in its graph yet).
         """
         deadline = time.monotonic() + timeout
         client = self.enable_client
         if not wait_until(client.service_is_ready, timeout):
             return False, 'service /drive/enable not available'
+        refused = ''
         while time.monotonic() < deadline:
             fut = client.call_async(self._SetBool.Request(data=on))
             if wait_until(fut.done, min(1.0, max(0.05, deadline - time.monotonic()))):
                 r = fut.result()
+                if r is not None and not r.success and 'allowed_commanders' in r.message:
+                    # a drive that just started may not have the operator's node name in
+                    # its graph yet (an unnamed client counts as not allowed): ask again
+                    refused = r.message
+                    time.sleep(0.5)
+                    continue
                 return (bool(r.success), r.message) if r is not None else (False, 'no result')
             fut.cancel()
             client.remove_pending_request(fut)
+        if refused:
+            return False, f'refused for {timeout:g} s: {refused}'
         return False, f'no reply from /drive/enable within {timeout:g} s'
 
     # -- queries --------------------------------------------------------------------------

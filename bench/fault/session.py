@@ -74,8 +74,9 @@ class FaultBench:
         for name in LAB_NODES:
             self.lab.start(name)
         t0 = time.monotonic()
+        # a start-up bound, not a speed figure: the twin took over 60 s at load 28
         ok = wait_until(lambda: all(len(self.probe.logs[t].recv) for t in READY_TOPICS)
-                        or not all(self.lab.alive(n) for n in LAB_NODES), 60.0)
+                        or not all(self.lab.alive(n) for n in LAB_NODES), 180.0)
         dead = [n for n in LAB_NODES if not self.lab.alive(n)]
         if not ok or dead:
             missing = [t for t in READY_TOPICS if not len(self.probe.logs[t].recv)]
