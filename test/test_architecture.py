@@ -138,3 +138,15 @@ def test_modules_stay_small_or_say_why(name):
     assert 'Size:' in doc, (
         f'{path.relative_to(ROOT)} has {n} lines (> {MAX_LINES}); split it by job or say '
         f'why it is one module in a "Size:" line of its docstring')
+
+
+def test_building_the_command_line_imports_no_heavy_library():
+    """Every ``drill-twin`` command builds the whole parser first: it must stay cheap
+    (importing the calibration for its key list once cost every command ~0.75 s)."""
+    import subprocess
+    import sys
+    code = ('import sys; from drill_twin.cli.main import build_parser; build_parser(); '
+            "heavy = sorted({m.split('.')[0] for m in sys.modules} & {'scipy', 'numba', "
+            "'matplotlib', 'rclpy', 'dask', 'mcap', 'mcap_ros2'}); "
+            'assert not heavy, heavy')
+    subprocess.run([sys.executable, '-c', code], check=True)

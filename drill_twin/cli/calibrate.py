@@ -26,7 +26,7 @@ INSTRUMENT_TOPICS = ('/rig/accel', '/rig/torque', '/drive/state')
 def add_parser(sub: argparse._SubParsersAction) -> None:
     """Register ``calibrate`` with the ``drill-twin`` subcommand parser."""
     from drill_twin.cli.options import add_config_options
-    from drill_twin.studies.calibrate import FIT_KEYS
+    from drill_twin.studies.fit_keys import FIT_KEYS
     p = sub.add_parser(
         'calibrate', help='estimate model parameters from a recording (accel, torque, drive)',
         description='Output-error least squares of model parameters against the '

@@ -24,6 +24,7 @@ from scipy.interpolate import CubicHermiteSpline
 from scipy.optimize import least_squares
 
 from drill_twin.config import Config, parameter_specs
+from drill_twin.studies.fit_keys import FIT_KEYS
 from drill_twin.contract import CHUCK_FRAME
 from drill_twin.errors import ConfigError, DrillTwinError
 from drill_twin.model.physics import COL
@@ -31,10 +32,6 @@ from drill_twin.model.rotor import Model, ModelDivergedError
 from drill_twin.recording.dataset import Recording
 
 #: config keys ``calibrate --fit`` accepts (continuous model parameters)
-FIT_KEYS = ('unbalance.radius', 'unbalance.mass', 'shaft.lateral_stiffness',
-            'shaft.lateral_damping', 'shaft.torsional_stiffness', 'shaft.torsional_damping',
-            'rotor.mass', 'rotor.inertia', 'mud.damping', 'mud.velocity_ratio',
-            'mud.added_mass', 'mud.stiffness', 'contact.friction')
 #: nuisance parameters: unbalance phase (rad) and the scaled initial-state corrections
 NUISANCE = ('unbalance.phase', 'x0', 'y0', 'vx0', 'vy0', 'twist0', 'twist_rate0')
 #: a fitted parameter whose relative std exceeds this is not determined
