@@ -9,6 +9,7 @@ the next valid command is followed within the ramp time.
 """
 from __future__ import annotations
 
+import itertools
 import math
 import random
 import re
@@ -25,6 +26,8 @@ if TYPE_CHECKING:
 
 TARGET2 = 5.236         # rad/s (50 rpm), the command after the flood
 FLOOD_N = 10_000
+#: commands/s the drive takes off its queue at least (bound of the backlog's drain time)
+DRAIN_RATE = 1000.0
 REFUSED_RE = re.compile(r'\((\d+) refused so far\)')
 
 
@@ -116,13 +119,37 @@ def refused_counts(bench: FaultBench) -> list[int]:
     return [int(m) for m in REFUSED_RE.findall(bench.lab.log_text('servo_drive'))]
 
 
-def refusal_marker(bench: FaultBench) -> Optional[int]:
-    """Send one NaN (after the 1 s log throttle) and read the drive's running count."""
-    n0 = len(refused_counts(bench))
-    time.sleep(1.2)
-    bench.probe.publish(math.nan)
-    ok = wait_until(lambda: len(refused_counts(bench)) > n0, 5.0)
-    return refused_counts(bench)[-1] if ok else None
+#: markers are out-of-range commands no flood sends: 123457, 123458, ... rad/s
+MARKER_BASE = 123456.0
+_MARKERS = itertools.count(1)
+
+
+def refusal_marker(bench: FaultBench) -> tuple[Optional[int], int]:
+    """The drive's running refusal count once every command sent before is counted:
+    (count, markers sent), count None if no marker's own log line showed.
+
+    The drive logs refusals at most once a second, each line with the running count. So:
+    wait until no refusal line came for 1.2 s (a flood's backlog may still be draining),
+    send a marker of a unique value, and read the count from that marker's own line (the
+    value is in it); if the throttle swallowed it (a backlog refusal was logged just
+    before), send another. Every marker sent is itself a refusal in the count.
+    """
+    sent = 0
+    deadline = time.monotonic() + 20.0
+    while time.monotonic() < deadline:
+        while time.monotonic() < deadline:           # quiet for 1.2 s
+            n0 = len(refused_counts(bench))
+            time.sleep(1.2)
+            if len(refused_counts(bench)) == n0:
+                break
+        value = MARKER_BASE + next(_MARKERS)
+        line = re.compile(rf'drive command {value:g} rad/s refused.*\((\d+) refused so far\)')
+        bench.probe.publish(value)
+        sent += 1
+        if wait_until(lambda: line.search(bench.lab.log_text('servo_drive')) is not None,
+                      3.0):
+            return int(line.search(bench.lab.log_text('servo_drive')).group(1)), sent
+    return None, sent
 
 
 def flood_values(bench: FaultBench, n: int, seed: int) -> tuple[list[float], int]:
@@ -151,7 +178,7 @@ def case_e(bench: FaultBench) -> None:
         if not ok or probe.wait_speed(SPEED, 0.01, SPEED / bench.max_acc + 5.0) is None:
             raise RuntimeError(f'drive not running before the flood: {msg}')
     vmax = bench.max_speed
-    r0 = refusal_marker(bench)
+    r0, _ = refusal_marker(bench)
     values, invalid = flood_values(bench, FLOOD_N, 11)
     cmd_log = probe.logs['/drive/command']
     probe.speed = None
@@ -170,11 +197,13 @@ def case_e(bench: FaultBench) -> None:
     # among them, and follows them in order before the next one: the bound is the speed
     # path it actually travelled after t1 at max_acceleration (a drive that stalls or
     # ramps slower than its limit still fails), not just the straight ramp from v_end.
+    # While that backlog drains the drive may hold a speed: DRAIN_RATE bounds its pace.
     path = travelled(probe.drive, v_end, t1, t_follow)
-    ramp = max(ramp, path / bench.max_acc + 5 * bench.tau + 0.5)
-    r1 = refusal_marker(bench)
+    ramp = max(ramp, path / bench.max_acc + 5 * bench.tau + 0.5
+               + command_depth() / DRAIN_RATE)
+    r1, sent1 = refusal_marker(bench)
     heard = len(cmd_log.recv) - n_cmd0
-    rejected = None if r0 is None or r1 is None else r1 - r0 - 1
+    rejected = None if r0 is None or r1 is None else r1 - r0 - sent1
     # the same mix paced at 500/s: what the drive counts when every command arrives
     paced, paced_invalid = flood_values(bench, 1000, 12)
     probe.speed = None
@@ -185,8 +214,8 @@ def case_e(bench: FaultBench) -> None:
             time.sleep(delay)
         probe.publish(v)
     probe.speed = TARGET2
-    r2 = refusal_marker(bench)
-    paced_rejected = None if r1 is None or r2 is None else r2 - r1 - 1
+    r2, sent2 = refusal_marker(bench)
+    paced_rejected = None if r1 is None or r2 is None else r2 - r1 - sent2
     t_end = time.time_ns()
     states = [d for d in probe.drive if t0 - NS <= d[3] <= t_end]
     vs = [abs(v) for _, v, _, _ in states]
@@ -198,10 +227,10 @@ def case_e(bench: FaultBench) -> None:
     print(f'  flood: {FLOOD_N} commands ({invalid} invalid) in {(t1 - t0) / NS:.3f} s '
           f"({rate:.0f}/s); the script's own /drive/command subscriber (depth 5000) got "
           f'{heard} (incl. markers)')
-    print(f'  drive refusal count (log): {r0} before, {r1} after (2 NaN markers) -> '
+    print(f'  drive refusal count (log): {r0} before, {r1} after ({sent1} marker(s)) -> '
           f'{rejected} refused in the flood')
     print(f'  paced: 1000 commands ({paced_invalid} invalid) at 500/s -> '
-          f'{paced_rejected} refused (count {r2})')
+          f'{paced_rejected} refused (count {r2}, {sent2} marker(s))')
     print(f'  /drive/state over {len(states)} states: peak |speed| {v_peak:.4f} rad/s '
           f'(max {vmax:g}), peak |accel| {a_peak:.4f} rad/s^2 (max {bench.max_acc:g})')
     print(f'  after the flood ({v_end:.3f} rad/s) {TARGET2} rad/s commanded: reached in '
@@ -225,7 +254,7 @@ def case_e(bench: FaultBench) -> None:
               f'paced 500/s: {paced_rejected} of {paced_invalid}',
               paced_rejected == paced_invalid and (rejected or 0) <= invalid, note)
     bench.add('e', 'flood: next valid command followed',
-              f'<= {ramp:.2f} s (path / max acc + 5 tau + 0.5)',
+              f'<= {ramp:.2f} s (path / max acc + 5 tau + 0.5 + drain)',
               '-' if follow is None else f'{follow:.2f} s to {TARGET2} rad/s',
               follow is not None and follow <= ramp)
 

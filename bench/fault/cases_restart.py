@@ -230,6 +230,8 @@ def restart_once(bench: FaultBench, node: str, k: int, wait_dead: bool = False
         gone = wait_until(lambda: not bench.probe.enable_client.service_is_ready(), 30.0)
         notes.append(f'killed server left the graph after {time.monotonic() - t:.2f} s'
                      if gone else 'killed server still in the graph after 30 s')
+    if bench.args.restart_delay > 0:
+        time.sleep(bench.args.restart_delay)
     if node == 'recorder':
         bench.recorder_file = bench.work / f'restart_{k}.mcap'
         t0 = bench.lab.start('recorder', f'output:={bench.recorder_file}', 'overwrite:=true')

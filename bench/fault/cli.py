@@ -80,6 +80,9 @@ def parse_args(argv: Optional[list[str]]) -> argparse.Namespace:
                    help='case r: restart the drive every time only once its killed server '
                    'left the graph (as a supervisor with a restart delay would; default: '
                    'every second restart)')
+    p.add_argument('--restart-delay', type=float, default=0.0, metavar='S',
+                   help="case r: wait S s between the kill and the restart (a supervisor's "
+                   'RestartSec; default 0: at once)')
     p.add_argument('--restart-nodes', default=','.join(RESTART_NODES),
                    help='case r: comma-separated nodes (default: %(default)s)')
     p.add_argument('--domain-id', type=int, default=None,
