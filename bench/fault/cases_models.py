@@ -21,6 +21,9 @@ if TYPE_CHECKING:
     from fault.session import FaultBench
 
 RESTART_BOUND_S = 5.0  # node up (first log line) -> first message of a restarted node
+#: how much later than the script the analysis may match a restarted writer, s (a reliable
+#: endpoint announcement lost and re-sent at Fast DDS's 1 s endpoint-discovery heartbeat)
+MATCH_SKEW_S = 1.0
 
 
 def case_c(bench: FaultBench) -> None:
@@ -94,9 +97,11 @@ def kill_restart(bench: FaultBench, name: str, topic: str, other: str, stream: s
     ok_rest = rc == -9 and drive_hz >= 0.8 * bench.drive_rate and other_hz > 100
     ok_resume = resume <= RESTART_BOUND_S
     # the true gap lies between the down time (last old sample -> process start)
-    # and what the script saw (it may match the new writer later than the analysis)
+    # and what the script saw, give or take the skew between two subscribers matching the
+    # new writer: either may match it first (the script later: a longer gap seen; the
+    # analysis later: a longer gap reported, 70 ms in a CI run of 2026-12-25)
     down = (t_start - log.stamp[i_new - 1]) / NS
-    ok_gap = gaps >= 1 and down - 0.02 <= rep_gap <= seen_gap + 0.02
+    ok_gap = gaps >= 1 and down - 0.02 <= rep_gap <= seen_gap + MATCH_SKEW_S
     bench.add('c', f'{name} kill -9: others keep running',
               f'drive state >= {0.8 * bench.drive_rate:g} Hz',
               f'drive {drive_hz:.0f} Hz, {other} {other_hz:.0f} Hz', ok_rest)
@@ -104,7 +109,7 @@ def kill_restart(bench: FaultBench, name: str, topic: str, other: str, stream: s
               f'<= {RESTART_BOUND_S:g} s after start-up', f'{resume:.2f} s (start-up '
               f'{(t_up - t_start) / NS:.2f} s)', ok_resume)
     bench.add('c', f'{name} gap in analysis diagnostics',
-              'reported, down time <= length <= seen',
+              'reported, down <= length <= seen + 1 s',
               f'reported {gaps:g} gap(s), {rep_gap:.3f} s; down {down:.3f} s, seen '
               f'{seen_gap:.3f} s ({len(jumps)} gap(s))', ok_gap and said)
     time.sleep(1.0)
