@@ -142,8 +142,14 @@ def checks(bench: FaultBench, node: str, t0: int, t_kill: int
                 'out: analysis hears /twin/accel': seen('/analysis/twin_accel_filtered',
                                                         seen('/twin/accel'))}
     if node == 'analysis':
-        return {'in: analysis hears /rig/accel': seen('/analysis/accel_filtered'),
-                'in: analysis hears /twin/accel': seen('/analysis/twin_accel_filtered'),
+        # each direction on its own: "in" from the new process's own counters (its first
+        # /diagnostics counting the stream, 1 s period), "out" from its filtered streams
+        return {'in: analysis counts /rig/accel': lambda: counted_after(bench, 'rig_accel', t0),
+                'in: analysis counts /twin/accel': lambda: counted_after(
+                    bench, 'twin_accel', t0),
+                'out: probe hears /analysis/accel_filtered': seen('/analysis/accel_filtered'),
+                'out: probe hears /analysis/twin_accel_filtered': seen(
+                    '/analysis/twin_accel_filtered'),
                 'out: probe hears /diagnostics': seen('/diagnostics')}
     if node == 'sensors':
         return {'in+out: accelerometer': seen('/rig/accel'),
@@ -188,6 +194,14 @@ def analysis_counts(bench: FaultBench, stream: str, after_ns: int = 0) -> dict[s
                  if recv > after_ns), {})
     return {k: last.get(f'{stream}_{k}', math.nan)
             for k in ('accepted', 'out_of_order', 'duplicate', 'gaps')}
+
+
+def counted_after(bench: FaultBench, stream: str, t_ns: int) -> Optional[int]:
+    """Receive time (ns) of the first /diagnostics after ``t_ns`` in which the analysis
+    counts accepted ``stream`` samples: a restarted analysis starts its counters at 0, so
+    this is its first report after it heard the stream (its input link works)."""
+    return next((recv for recv, _, _, v in list(bench.probe.diags)
+                 if recv > t_ns and v.get(f'{stream}_accepted', 0.0) > 0), None)
 
 
 def counts_note(before: dict[str, float], after: dict[str, float], stream: str) -> str:
