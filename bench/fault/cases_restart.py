@@ -142,8 +142,8 @@ def checks(bench: FaultBench, node: str, t0: int, t_kill: int
                 'out: analysis hears /twin/accel': seen('/analysis/twin_accel_filtered',
                                                         seen('/twin/accel'))}
     if node == 'analysis':
-        # each direction on its own: "in" from the new process's own counters (its first
-        # /diagnostics counting the stream, 1 s period), "out" from its filtered streams
+        # each direction on its own: "in" from the new process's own counters, "out" from
+        # its filtered streams and reports reaching the probe
         return {'in: analysis counts /rig/accel': lambda: counted_after(bench, 'rig_accel', t0),
                 'in: analysis counts /twin/accel': lambda: counted_after(
                     bench, 'twin_accel', t0),
@@ -197,11 +197,15 @@ def analysis_counts(bench: FaultBench, stream: str, after_ns: int = 0) -> dict[s
 
 
 def counted_after(bench: FaultBench, stream: str, t_ns: int) -> Optional[int]:
-    """Receive time (ns) of the first /diagnostics after ``t_ns`` in which the analysis
-    counts accepted ``stream`` samples: a restarted analysis starts its counters at 0, so
-    this is its first report after it heard the stream (its input link works)."""
-    return next((recv for recv, _, _, v in list(bench.probe.diags)
-                 if recv > t_ns and v.get(f'{stream}_accepted', 0.0) > 0), None)
+    """When (ns) a restarted analysis started hearing ``stream``: from its first
+    /diagnostics received after ``t_ns`` that counts accepted samples, the receive time less
+    ``accepted / nominal rate`` (a new process's counters start at 0). Its input link, read
+    apart from the link that brings its reports to the probe."""
+    for recv, _, _, v in list(bench.probe.diags):
+        n, rate = v.get(f'{stream}_accepted', 0.0), v.get(f'{stream}_nominal_rate_hz', 0.0)
+        if recv > t_ns and n > 0 and rate > 0:
+            return max(t_ns, recv - int(n / rate * NS))
+    return None
 
 
 def counts_note(before: dict[str, float], after: dict[str, float], stream: str) -> str:

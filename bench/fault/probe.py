@@ -82,9 +82,12 @@ class Probe:
         from drill_twin.recording.cdr import header_stamp_ns
         from drill_twin.nodes.qos import COMMAND_QOS
         from drill_twin.nodes.messages import message_class
-        from drill_twin.nodes.runtime import make_executor
+        from drill_twin.nodes.runtime import make_executor, prepare_middleware
 
         self._rclpy = rclpy
+        # the middleware set up as in every lab process (Fast DDS profile, transports): a
+        # participant on rmw's defaults announces itself every 3 s, not 0.5 s
+        prepare_middleware()
         self.ctx = rclpy.Context()
         rclpy.init(context=self.ctx, signal_handler_options=SignalHandlerOptions.NO)
         # named as the lab's operator: config/lab.yaml lets only `operator` command the drive

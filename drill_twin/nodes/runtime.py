@@ -39,13 +39,21 @@ from drill_twin.errors import ConfigError, DrillTwinError
 #: shared memory to a LOCALHOST participant whatever the profile says, so
 #: :func:`prepare_middleware` runs it as SYSTEM_DEFAULT, which leaves the profile alone.
 #: ``lease``: the transports as rmw and Fast DDS set them.
+#: SO_RCVBUF asked for each UDP socket (bytes; Linux grants at most net.core.rmem_max, and
+#: Fast DDS keeps what it was granted). A participant that (re)starts into a running lab is
+#: sent every peer's endpoint announcements at once; with the 208 KiB default its discovery
+#: socket overflowed (227 datagrams dropped in one restart, /proc/net/udp) and the lost
+#: announcements waited for the builtin writers' 1 s heartbeat: restarted nodes were heard
+#: 2-3 s late instead of < 1 s (README "Fault injection").
+RECEIVE_BUFFER = 4 * 1024 * 1024
 _HEAD = """<?xml version="1.0" encoding="UTF-8"?>
 <profiles xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
 """
 _UDP = """  <transport_descriptors>
     <transport_descriptor>
       <transport_id>drill_twin_udp</transport_id>
-      <type>UDPv4</type>{extra}
+      <type>UDPv4</type>
+      <receiveBufferSize>{rcvbuf}</receiveBufferSize>{extra}
     </transport_descriptor>
   </transport_descriptors>
 """
@@ -72,10 +80,10 @@ _LOCAL_DISCOVERY = """
       <initialPeersList><locator><udpv4><address>127.0.0.1</address></udpv4></locator>
       </initialPeersList>"""
 PROFILES = {
-    'loopback': _HEAD + _UDP.format(extra=_LOOPBACK) + _PARTICIPANT.format(
-        transports=_USE_UDP, locators=_LOCAL_DISCOVERY),
-    'udp': _HEAD + _UDP.format(extra='') + _PARTICIPANT.format(
-        transports=_USE_UDP, locators=''),
+    'loopback': _HEAD + _UDP.format(rcvbuf=RECEIVE_BUFFER, extra=_LOOPBACK)
+    + _PARTICIPANT.format(transports=_USE_UDP, locators=_LOCAL_DISCOVERY),
+    'udp': _HEAD + _UDP.format(rcvbuf=RECEIVE_BUFFER, extra='')
+    + _PARTICIPANT.format(transports=_USE_UDP, locators=''),
     'lease': _HEAD + _PARTICIPANT.format(transports='', locators=''),
 }
 #: the profile of the lab's discovery range (LOCALHOST)
