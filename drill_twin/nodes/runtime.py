@@ -29,6 +29,13 @@ from rclpy.task import Future
 
 from drill_twin.errors import ConfigError, DrillTwinError
 
+#: SO_RCVBUF asked for each UDP socket (bytes; Linux grants at most net.core.rmem_max, and
+#: Fast DDS keeps what it was granted). A participant that (re)starts into a running lab is
+#: sent every peer's endpoint announcements at once: with the 208 KiB default a restarted
+#: node's discovery socket dropped 227 datagrams in one burst (/proc/net/udp), recovered
+#: only by Fast DDS's re-sends; with 4 MiB the lab's UDP receive drops over 10 restarts
+#: fell from 553 (6 restarts) to 0 (2026-12-25, bench/README.md "fault_injection.py").
+RECEIVE_BUFFER = 4 * 1024 * 1024
 #: Fast DDS profiles applied unless the user names one (:func:`profile_kind` picks). Each:
 #: a participant that stops announcing (a killed process) leaves every peer's graph after
 #: 2 s instead of 20 s. ``loopback`` and ``udp``: UDPv4 alone, no shared memory -- Fast DDS
@@ -39,13 +46,6 @@ from drill_twin.errors import ConfigError, DrillTwinError
 #: shared memory to a LOCALHOST participant whatever the profile says, so
 #: :func:`prepare_middleware` runs it as SYSTEM_DEFAULT, which leaves the profile alone.
 #: ``lease``: the transports as rmw and Fast DDS set them.
-#: SO_RCVBUF asked for each UDP socket (bytes; Linux grants at most net.core.rmem_max, and
-#: Fast DDS keeps what it was granted). A participant that (re)starts into a running lab is
-#: sent every peer's endpoint announcements at once; with the 208 KiB default its discovery
-#: socket overflowed (227 datagrams dropped in one restart, /proc/net/udp) and the lost
-#: announcements waited for the builtin writers' 1 s heartbeat: restarted nodes were heard
-#: 2-3 s late instead of < 1 s (README "Fault injection").
-RECEIVE_BUFFER = 4 * 1024 * 1024
 _HEAD = """<?xml version="1.0" encoding="UTF-8"?>
 <profiles xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
 """
