@@ -2,9 +2,10 @@
 
 The chunks that overlap the time window and hold a wanted channel (chunk index) are read
 and decompressed in threads; the records of a chunk are located by vectorised scanning of
-its framing, and the messages of a fixed-layout topic are sliced into columns with one
-gather per field, after every message is checked against the layout of the topic's first
-message. A topic that fails the check is decoded instead (rules: docs/design.md).
+its framing, and the messages of a fixed-layout topic are sliced into columns by one
+compiled pass over their words (``_gather``), which checks every message against the
+layout of the topic's first message. A topic that fails the check is decoded instead
+(rules: docs/design.md).
 
 Size: one pool job (``_work``) reads, inflates into a reused buffer, locates the records and
 gathers every topic's columns of 4 chunks in one pass; the chunk framing and the column
@@ -17,6 +18,7 @@ from collections import deque
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 import functools
+import mmap
 import os
 import struct
 import threading
@@ -304,25 +306,37 @@ def _spec(lay: Any, columns: dict[str, int], first: bytes) -> Optional[_Spec]:
     return _Spec(n, np.array(index, dtype=np.int64), mask, want, lay.stamped, tuple(cols))
 
 
+def _anonymous(shape: tuple[int, int]) -> NDArray[np.uint64]:
+    """A uint64 array in an anonymous memory map of its own: its pages go back to the
+    system as soon as it is dropped. From malloc, blocks freed by the main thread stayed
+    in the pool threads' heaps (glibc's adaptive mmap threshold): load_recording of a 600 s
+    file peaked at 2.83x the decoded arrays instead of 1.87x (2026-12-25)."""
+    n = shape[0] * shape[1]
+    if not n:
+        return np.empty(shape, dtype=np.uint64)
+    return np.frombuffer(mmap.mmap(-1, 8 * n), dtype=np.uint64, count=n).reshape(shape)
+
+
 def _take(spec: _Spec, buf: NDArray[np.uint8], at: Int64Array, lengths: Int64Array
-          ) -> Optional[tuple[Optional[Int64Array], list[Optional[FloatArray]]]]:
-    """(stamps in ns or None, one array per column -- None: a NaN column) of the messages
-    at ``at``, or None if a message breaks the spec. One gather per word (each result
-    contiguous: a column is joined by block copies and freed block by block)."""
+          ) -> Optional[tuple[Optional[Int64Array], NDArray[np.uint64]]]:
+    """(stamps in ns or None, block) of the messages at ``at``, or None if a message breaks
+    the spec. One compiled pass reads each message's words (:mod:`._gather`); the block
+    holds one row per gathered word after the checked ones (the stamp word first when
+    stamped): word ``j`` of ``spec.index`` is row ``j - spec.n_check``."""
     if not np.all(lengths == spec.length):
         return None
-    words = _view(buf, '<u8')
+    from drill_twin.recording._gather import gather_words    # numba: on the first gather
     k = spec.n_check
-    if k and not np.array_equal(words[spec.index[:k, None] + at] & spec.mask[:, None],
-                                np.broadcast_to(spec.want[:, None], (k, at.size))):
+    block = _anonymous((spec.index.size - k, at.size))
+    if not gather_words(_view(buf, '<u8'), np.ascontiguousarray(at, dtype=np.int64),
+                        spec.index, spec.mask, spec.want, block):
         return None
     stamps = None
     if spec.stamped:
-        w = words[at + spec.index[k]]
+        w = block[0]
         stamps = join_ns_array((w & np.uint64(0xFFFFFFFF)).astype(np.uint32).view(np.int32),
                                w >> np.uint64(32))
-    return stamps, [None if j < 0 else words[at + spec.index[j]].view('<f8')
-                    for _, j in spec.columns]
+    return stamps, block
 
 
 #: One channel's messages of a chunk: (payload starts, lengths, log times), and the
@@ -459,8 +473,7 @@ class ColumnCollector(RawCollector):
         self.stamps: list[Int64Array] = []
         self.spec = _spec(self.layout, self.columns, first) if self.ok else None
         self.ok = self.spec is not None
-        self.blocks: list[list[FloatArray]] = [[] for _ in (self.spec.columns if self.ok
-                                                           else ())]
+        self.blocks: list[NDArray[np.uint64]] = []    # gathered words, a block per job
 
     def add_words(self, logs: Int64Array, taken: Optional[tuple]) -> None:
         """Take one block of :func:`_take` (None: a layout change drops the topic)."""
@@ -470,13 +483,11 @@ class ColumnCollector(RawCollector):
             self.ok = False               # layout changed: this topic goes through the decoder
             self.blocks, self.logs, self.stamps = [], [], []
             return
-        stamps, cols = taken
+        stamps, block = taken
         self.logs.append(logs)
         if stamps is not None:
             self.stamps.append(stamps)
-        for store, col in zip(self.blocks, cols):
-            if col is not None:
-                store.append(col)
+        self.blocks.append(block)
 
     def add_block(self, buf: NDArray[np.uint8], at: Int64Array, lengths: Int64Array,
                   logs: Int64Array) -> None:
@@ -487,16 +498,24 @@ class ColumnCollector(RawCollector):
     def finish(self) -> tuple[Int64Array, Int64Array, dict[str, FloatArray]]:
         """(stamps or log times, log times, columns) in log-time order, ns and SI.
 
-        Each column's blocks are dropped as soon as it is joined (peak memory: the arrays
-        and one column's blocks)."""
+        The columns are allocated whole and each block is dropped once copied (peak memory:
+        the arrays and one block)."""
         logs = _join(self.logs)
         self.logs = [logs]
         stamps = _join(self.stamps) if self.spec.stamped else logs
         self.stamps = []
-        cols = {}
-        for (name, j), store in zip(self.spec.columns, self.blocks):
-            cols[name] = np.full(logs.size, np.nan) if j < 0 else _join(store)
-        self.blocks = [[] for _ in self.spec.columns]
+        k = self.spec.n_check
+        cols = {name: np.full(logs.size, np.nan) if j < 0 else np.empty(logs.size)
+                for name, j in self.spec.columns}
+        rows = [(cols[name], j - k) for name, j in self.spec.columns if j >= 0]
+        pos, blocks = 0, self.blocks
+        blocks.reverse()
+        while blocks:
+            block = blocks.pop()
+            n = block.shape[1]
+            for col, r in rows:
+                col[pos:pos + n] = block[r].view('<f8')
+            pos += n
         if logs.size > 1 and np.any(np.diff(logs) < 0):   # the index reader's order
             order = np.argsort(logs, kind='stable')
             stamps, logs = stamps[order], logs[order]
