@@ -6,7 +6,23 @@ per Imu-sized message, about 40 % of the reader's CPU (2026-12-25, bench/README.
 replayer and the nodes, which import the reader module for its chunk tools, never load
 numba (~0.25 s).
 """
+import mmap
+
 from numba import njit
+import numpy as np
+from numpy.typing import NDArray
+
+
+def anonymous(shape: tuple[int, int]) -> NDArray[np.uint64]:
+    """A uint64 array (the gather's block) in an anonymous memory map of its own: its pages
+    go back to the system as soon as it is dropped. From malloc, blocks freed by the main
+    thread stayed in the pool threads' heaps (glibc's adaptive mmap threshold):
+    load_recording of a 600 s file peaked at 2.83x the decoded arrays instead of 1.87x
+    (2026-12-25)."""
+    n = shape[0] * shape[1]
+    if not n:
+        return np.empty(shape, dtype=np.uint64)
+    return np.frombuffer(mmap.mmap(-1, 8 * n), dtype=np.uint64, count=n).reshape(shape)
 
 
 @njit(cache=True, nogil=True)

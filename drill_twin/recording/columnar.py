@@ -18,7 +18,6 @@ from collections import deque
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 import functools
-import mmap
 import os
 import struct
 import threading
@@ -306,17 +305,6 @@ def _spec(lay: Any, columns: dict[str, int], first: bytes) -> Optional[_Spec]:
     return _Spec(n, np.array(index, dtype=np.int64), mask, want, lay.stamped, tuple(cols))
 
 
-def _anonymous(shape: tuple[int, int]) -> NDArray[np.uint64]:
-    """A uint64 array in an anonymous memory map of its own: its pages go back to the
-    system as soon as it is dropped. From malloc, blocks freed by the main thread stayed
-    in the pool threads' heaps (glibc's adaptive mmap threshold): load_recording of a 600 s
-    file peaked at 2.83x the decoded arrays instead of 1.87x (2026-12-25)."""
-    n = shape[0] * shape[1]
-    if not n:
-        return np.empty(shape, dtype=np.uint64)
-    return np.frombuffer(mmap.mmap(-1, 8 * n), dtype=np.uint64, count=n).reshape(shape)
-
-
 def _take(spec: _Spec, buf: NDArray[np.uint8], at: Int64Array, lengths: Int64Array
           ) -> Optional[tuple[Optional[Int64Array], NDArray[np.uint64]]]:
     """(stamps in ns or None, block) of the messages at ``at``, or None if a message breaks
@@ -325,9 +313,9 @@ def _take(spec: _Spec, buf: NDArray[np.uint8], at: Int64Array, lengths: Int64Arr
     stamped): word ``j`` of ``spec.index`` is row ``j - spec.n_check``."""
     if not np.all(lengths == spec.length):
         return None
-    from drill_twin.recording._gather import gather_words    # numba: on the first gather
+    from drill_twin.recording._gather import anonymous, gather_words   # numba: first gather
     k = spec.n_check
-    block = _anonymous((spec.index.size - k, at.size))
+    block = anonymous((spec.index.size - k, at.size))
     if not gather_words(_view(buf, '<u8'), np.ascontiguousarray(at, dtype=np.int64),
                         spec.index, spec.mask, spec.want, block):
         return None
